@@ -1,0 +1,1 @@
+"""Subcommands of the `jaxrail` CLI; see jaxrail.cli."""

@@ -1,0 +1,168 @@
+"""One launch, breech to muzzle: `simulate(params, start, ...)`.
+
+A pure function built on `diffrax.diffeqsolve` (M1-M9): the power-module
+trigger times are jump times of the step-size controller, the muzzle y = L_b
+is a terminal event located by root finding, and failures inside jit come back
+as a `ResultCode`, never as an exception.
+"""
+
+from __future__ import annotations
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+from jaxtyping import Array, Float, Int
+
+from jaxrail.dynamics import LEAN_START_FRACTION, vector_field
+from jaxrail.params import Params, Start
+from jaxrail.state import State, index, initial_state
+
+LEAN_THRESHOLD = 1e-6  # |mean front position| below this is "none" [m] (M11)
+
+
+class ResultCode:
+    """Outcome of a launch (an int inside jit)."""
+
+    MUZZLE = 0  #: reached the muzzle: a complete launch
+    NO_EXIT = 1  #: did not reach the muzzle by t_max
+    MAX_STEPS = 2  #: the solver ran out of steps
+    FAILED = 3  #: non-finite state or another solver failure
+
+    NAMES = {0: "muzzle", 1: "no_exit", 2: "max_steps", 3: "failed"}
+
+
+LEAN_NAMES = {1: "right", -1: "left", 0: "none"}
+
+
+class Summary(eqx.Module):
+    """What a launch comes to (SI units). Batched when simulate is vmapped.
+
+    muzzle_velocity [m/s], exit_time [s], peak_current [A], x_exit [m],
+    theta_exit [rad], wear_right / wear_left: W_1, W_2 at exit [m],
+    max_abs_x [m], max_abs_theta [rad], lean_mean: mean front position over the
+    last 20% of the barrel [m], lean_side: +1 right, -1 left, 0 none,
+    num_steps: solver steps (accepted and rejected), result: a ResultCode.
+    """
+
+    muzzle_velocity: Float[Array, ...]
+    exit_time: Float[Array, ...]
+    peak_current: Float[Array, ...]
+    x_exit: Float[Array, ...]
+    theta_exit: Float[Array, ...]
+    wear_right: Float[Array, ...]
+    wear_left: Float[Array, ...]
+    max_abs_x: Float[Array, ...]
+    max_abs_theta: Float[Array, ...]
+    lean_mean: Float[Array, ...]
+    lean_side: Int[Array, ...]
+    num_steps: Int[Array, ...]
+    result: Int[Array, ...]
+
+    def to_dict(self) -> dict:
+        """A JSON-ready dict of one launch's summary (the `--json` keys)."""
+        d = {name: getattr(self, name).item() for name in self.__dataclass_fields__}
+        d["lean_side"] = LEAN_NAMES[int(d["lean_side"])]
+        d["result"] = ResultCode.NAMES[int(d["result"])]
+        d["num_steps"] = int(d["num_steps"])
+        return d
+
+
+class Solution(eqx.Module):
+    """A launch: times ts [s] (n_save,), the State at each, and the Summary."""
+
+    ts: Float[Array, "... n"]
+    states: State
+    summary: Summary
+
+
+def lean_side(lean_mean) -> Array:
+    """+1 right, -1 left, 0 below 1 um (M11)."""
+    return jnp.where(jnp.abs(lean_mean) < LEAN_THRESHOLD, 0, jnp.sign(lean_mean)).astype(jnp.int32)
+
+
+def result_code(result: diffrax.RESULTS, z1: Array) -> Array:
+    code = jnp.where(
+        result == diffrax.RESULTS.event_occurred,
+        ResultCode.MUZZLE,
+        jnp.where(
+            result == diffrax.RESULTS.successful,
+            ResultCode.NO_EXIT,
+            jnp.where(result == diffrax.RESULTS.max_steps_reached, ResultCode.MAX_STEPS, ResultCode.FAILED),
+        ),
+    )
+    return jnp.where(jnp.all(jnp.isfinite(z1)), code, ResultCode.FAILED).astype(jnp.int32)
+
+
+def muzzle_event(params: Params) -> diffrax.Event:
+    """Terminal event at y = L_b, located by Newton's method (M6)."""
+    iy = index(params.circuit.n_modules, "y")
+    return diffrax.Event(
+        lambda t, y, args, **kwargs: y[iy] - args.launcher.L_b,
+        root_finder=optx.Newton(rtol=1e-12, atol=1e-15),
+    )
+
+
+@eqx.filter_jit
+def simulate(
+    params: Params,
+    start: Start = Start(),
+    *,
+    solver: diffrax.AbstractSolver = diffrax.Tsit5(),
+    rtol: float = 1e-6,
+    atol: float = 1e-9,
+    t_max: float = 10e-3,
+    max_steps: int = 16384,
+    n_save: int = 2001,
+    track_energy: bool = False,
+    adjoint: diffrax.AbstractAdjoint = diffrax.RecursiveCheckpointAdjoint(),
+) -> Solution:
+    """Simulate one launch from the breech to the muzzle.
+
+    params: model parameters (M9); start: initial lateral state (M1);
+    solver: any explicit diffrax solver; rtol, atol: step-size tolerances of
+    the PID controller (atol in SI units of each state); t_max: give up at
+    this time [s]; n_save: number of output times, uniform from 0 to the exit
+    time; track_energy: also integrate the energy terms (State.energy).
+    Returns a Solution; vmap it over params and/or start for ensembles.
+    """
+    z0 = initial_state(params, start, track_energy)
+    controller = diffrax.PIDController(rtol=rtol, atol=atol, jump_ts=params.circuit.t_trigger)
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(vector_field),
+        solver,
+        t0=0.0,
+        t1=t_max,
+        dt0=None,
+        y0=z0,
+        args=params,
+        stepsize_controller=controller,
+        event=muzzle_event(params),
+        saveat=diffrax.SaveAt(t1=True, dense=True),
+        max_steps=max_steps,
+        adjoint=adjoint,
+        throw=False,
+    )
+    t1, z1 = sol.ts[-1], sol.ys[-1]
+    ts = jnp.linspace(0.0, t1, n_save)
+    zs = jax.vmap(sol.evaluate)(ts).at[-1].set(z1)
+    states = State.from_flat(zs, params.circuit.n_modules)
+    final = State.from_flat(z1, params.circuit.n_modules)
+    lean_mean = final.lean / ((1.0 - LEAN_START_FRACTION) * params.launcher.L_b)
+    summary = Summary(
+        muzzle_velocity=final.v_y,
+        exit_time=t1,
+        peak_current=jnp.max(states.current),
+        x_exit=final.x,
+        theta_exit=final.theta,
+        wear_right=final.W_1,
+        wear_left=final.W_2,
+        max_abs_x=jnp.max(jnp.abs(states.x)),
+        max_abs_theta=jnp.max(jnp.abs(states.theta)),
+        lean_mean=lean_mean,
+        lean_side=lean_side(lean_mean),
+        num_steps=sol.stats["num_steps"],
+        result=result_code(sol.result, z1),
+    )
+    return Solution(ts=ts, states=states, summary=summary)
