@@ -25,4 +25,9 @@ from jaxrail.simulate import Summary as Summary
 from jaxrail.simulate import simulate as simulate
 from jaxrail.state import State as State  # noqa: E402
 
+from jaxrail.config import ConfigError as ConfigError  # noqa: E402
+from jaxrail.config import Scenario as Scenario  # noqa: E402
+from jaxrail.config import load_scenario as load_scenario  # noqa: E402
+from jaxrail.examples import example as example  # noqa: E402
+
 __version__ = "0.1.0"

@@ -46,19 +46,19 @@ class Summary(eqx.Module):
     num_steps: solver steps (accepted and rejected), result: a ResultCode.
     """
 
-    muzzle_velocity: Float[Array, ...]
-    exit_time: Float[Array, ...]
-    peak_current: Float[Array, ...]
-    x_exit: Float[Array, ...]
-    theta_exit: Float[Array, ...]
-    wear_right: Float[Array, ...]
-    wear_left: Float[Array, ...]
-    max_abs_x: Float[Array, ...]
-    max_abs_theta: Float[Array, ...]
-    lean_mean: Float[Array, ...]
-    lean_side: Int[Array, ...]
-    num_steps: Int[Array, ...]
-    result: Int[Array, ...]
+    muzzle_velocity: Float[Array, "*batch"]
+    exit_time: Float[Array, "*batch"]
+    peak_current: Float[Array, "*batch"]
+    x_exit: Float[Array, "*batch"]
+    theta_exit: Float[Array, "*batch"]
+    wear_right: Float[Array, "*batch"]
+    wear_left: Float[Array, "*batch"]
+    max_abs_x: Float[Array, "*batch"]
+    max_abs_theta: Float[Array, "*batch"]
+    lean_mean: Float[Array, "*batch"]
+    lean_side: Int[Array, "*batch"]
+    num_steps: Int[Array, "*batch"]
+    result: Int[Array, "*batch"]
 
     def to_dict(self) -> dict:
         """A JSON-ready dict of one launch's summary (the `--json` keys)."""
@@ -72,7 +72,7 @@ class Summary(eqx.Module):
 class Solution(eqx.Module):
     """A launch: times ts [s] (n_save,), the State at each, and the Summary."""
 
-    ts: Float[Array, "... n"]
+    ts: Float[Array, "*batch n"]
     states: State
     summary: Summary
 
@@ -104,6 +104,41 @@ def muzzle_event(params: Params) -> diffrax.Event:
     )
 
 
+def solve_launch(
+    params: Params,
+    start: Start,
+    *,
+    saveat: diffrax.SaveAt,
+    solver: diffrax.AbstractSolver = diffrax.Tsit5(),
+    rtol: float = 1e-6,
+    atol: float = 1e-9,
+    t_max: float = 10e-3,
+    max_steps: int = 16384,
+    track_energy: bool = False,
+    adjoint: diffrax.AbstractAdjoint = diffrax.RecursiveCheckpointAdjoint(),
+) -> diffrax.Solution:
+    """The diffrax solve of one launch (M1-M9) with any `saveat`: the common
+    core of `simulate`, the fits and the chaos measures. The trigger times are
+    jump times; the muzzle is a terminal event; failures come back in
+    `sol.result` (use `result_code`)."""
+    controller = diffrax.PIDController(rtol=rtol, atol=atol, jump_ts=params.circuit.t_trigger)
+    return diffrax.diffeqsolve(
+        diffrax.ODETerm(vector_field),
+        solver,
+        t0=0.0,
+        t1=t_max,
+        dt0=None,
+        y0=initial_state(params, start, track_energy),
+        args=params,
+        stepsize_controller=controller,
+        event=muzzle_event(params),
+        saveat=saveat,
+        max_steps=max_steps,
+        adjoint=adjoint,
+        throw=False,
+    )
+
+
 @eqx.filter_jit
 def simulate(
     params: Params,
@@ -123,26 +158,23 @@ def simulate(
     params: model parameters (M9); start: initial lateral state (M1);
     solver: any explicit diffrax solver; rtol, atol: step-size tolerances of
     the PID controller (atol in SI units of each state); t_max: give up at
-    this time [s]; n_save: number of output times, uniform from 0 to the exit
-    time; track_energy: also integrate the energy terms (State.energy).
-    Returns a Solution; vmap it over params and/or start for ensembles.
+    this time [s]; max_steps: solver step budget; n_save: number of output
+    times, uniform from 0 to the exit time (the summary's maxima are taken
+    over them); track_energy: also integrate the energy terms (State.energy).
+    Returns a Solution; vmap it over params and/or start for small ensembles
+    (`jaxrail.engine` runs large ones).
     """
-    z0 = initial_state(params, start, track_energy)
-    controller = diffrax.PIDController(rtol=rtol, atol=atol, jump_ts=params.circuit.t_trigger)
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(vector_field),
-        solver,
-        t0=0.0,
-        t1=t_max,
-        dt0=None,
-        y0=z0,
-        args=params,
-        stepsize_controller=controller,
-        event=muzzle_event(params),
+    sol = solve_launch(
+        params,
+        start,
         saveat=diffrax.SaveAt(t1=True, dense=True),
+        solver=solver,
+        rtol=rtol,
+        atol=atol,
+        t_max=t_max,
         max_steps=max_steps,
+        track_energy=track_energy,
         adjoint=adjoint,
-        throw=False,
     )
     t1, z1 = sol.ts[-1], sol.ys[-1]
     ts = jnp.linspace(0.0, t1, n_save)

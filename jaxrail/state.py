@@ -43,18 +43,18 @@ class State(eqx.Module):
     [J], or None.
     """
 
-    u: Float[Array, "... K"]
-    i: Float[Array, "... K"]
-    x: Float[Array, ...]
-    v_x: Float[Array, ...]
-    y: Float[Array, ...]
-    v_y: Float[Array, ...]
-    theta: Float[Array, ...]
-    omega: Float[Array, ...]
-    W_1: Float[Array, ...]
-    W_2: Float[Array, ...]
-    lean: Float[Array, ...]
-    energy: Float[Array, "... 3"] | None = None
+    u: Float[Array, "*batch K"]
+    i: Float[Array, "*batch K"]
+    x: Float[Array, "*batch"]
+    v_x: Float[Array, "*batch"]
+    y: Float[Array, "*batch"]
+    v_y: Float[Array, "*batch"]
+    theta: Float[Array, "*batch"]
+    omega: Float[Array, "*batch"]
+    W_1: Float[Array, "*batch"]
+    W_2: Float[Array, "*batch"]
+    lean: Float[Array, "*batch"]
+    energy: Float[Array, "*batch 3"] | None = None
 
     @classmethod
     def from_flat(cls, z: Array, n_modules: int) -> State:
