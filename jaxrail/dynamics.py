@@ -50,19 +50,28 @@ def forces(t, z: Float[Array, " n"], params: Params) -> dict:
     sin_theta = jnp.sin(theta)
     deltas = contact.compressions(x, sin_theta, eta_f, eta_r, g_front, g_rear, W_1, W_2, Delta_f, Delta_r)
     N1, N2, N3, N4 = contact.normal_forces(deltas, N_P, params.contact)
-    N_total = N1 + N2 + N3 + N4
+    N_total = (N1 + N2) + (N3 + N4)
 
     # M5: friction
     mu = friction.effective_coefficient(v_y, T, N_total, params.friction)
 
     # M6: equations of motion
-    a_x = (N2 + N4 - N1 - N3) / arm.m
-    a_y = (T - mu * N_total) / arm.m
-    a_y = jnp.where(v_y > 0.0, a_y, jnp.maximum(a_y, 0.0))  # never backwards
+    # Lateral sums are written as differences of mirror pairs, so a mirrored
+    # start gives the exactly mirrored motion in floating point.
+    lateral = (N2 - N1) + (N4 - N3)
+    a_x = lateral / arm.m
+    # At rest the static friction holds it exactly until T > mu_s sum N (M5);
+    # it never moves backwards: a step that overshoots v_y below 0 is rest.
+    a_y = jnp.where(
+        v_y > 0.0,
+        (T - mu * N_total) / arm.m,
+        jnp.maximum(T - params.friction.mu_s * N_total, 0.0) / arm.m,
+    )
+    dy = jnp.maximum(v_y, 0.0)
     moment = (
         eta_f * (N1 - N2)
         + eta_r * (N3 - N4)
-        + lau.d0 * mu * (N2 + N4 - N1 - N3)
+        + lau.d0 * mu * lateral
         + propulsion.propulsion_moment(T, arm.rho, sin_theta)
     )
     alpha = moment / arm.J
@@ -89,6 +98,7 @@ def forces(t, z: Float[Array, " n"], params: Params) -> dict:
         N=(N1, N2, N3, N4),
         mu=mu,
         a_x=a_x,
+        dy=dy,
         a_y=a_y,
         alpha=alpha,
         dW=(dW_1, dW_2),
@@ -104,7 +114,7 @@ def vector_field(t, z: Float[Array, " n"], params: Params) -> Float[Array, " n"]
     """dz/dt for the flat state z (M1) [SI units per second]."""
     f = forces(t, z, params)
     x, v_x, y, v_y, theta, omega, W_1, W_2 = f["state"]
-    mech = jnp.stack([v_x, f["a_x"], v_y, f["a_y"], omega, f["alpha"], *f["dW"], f["dlean"]])
+    mech = jnp.stack([v_x, f["a_x"], f["dy"], f["a_y"], omega, f["alpha"], *f["dW"], f["dlean"]])
     parts = [f["du"], f["di_k"], mech]
     k = params.circuit.n_modules
     if z.shape[-1] == n_states(k) + N_ENERGY:
@@ -121,6 +131,6 @@ def energy_rates(f: dict, params: Params) -> Float[Array, " 3"]:
     resistive = jnp.sum(params.circuit.R_k * i_k**2) + load_resistance(y, params.launcher) * i**2
     N1, N2, N3, N4 = f["N"]
     d0 = params.launcher.d0
-    friction_power = f["mu"] * ((N1 + N2 + N3 + N4) * v_y + d0 * omega * (N1 + N3 - N2 - N4))
+    friction_power = f["mu"] * (((N1 + N2) + (N3 + N4)) * v_y - d0 * omega * ((N2 - N1) + (N4 - N3)))
     torque_power = propulsion.propulsion_moment(f["T"], params.armature.rho, f["sin_theta"]) * omega
     return jnp.stack([resistive, friction_power, torque_power])

@@ -82,7 +82,12 @@ def lean_side(lean_mean) -> Array:
     return jnp.where(jnp.abs(lean_mean) < LEAN_THRESHOLD, 0, jnp.sign(lean_mean)).astype(jnp.int32)
 
 
-def result_code(result: diffrax.RESULTS, z1: Array) -> Array:
+def result_code(result: diffrax.RESULTS, z1: Array, params: Params | None = None) -> Array:
+    """The ResultCode of a solve; with `params`, a vector field that is not
+    finite at the final state (NaN parameters, say) is FAILED too."""
+    finite = jnp.all(jnp.isfinite(z1))
+    if params is not None:
+        finite = finite & jnp.all(jnp.isfinite(vector_field(0.0, z1, params)))
     code = jnp.where(
         result == diffrax.RESULTS.event_occurred,
         ResultCode.MUZZLE,
@@ -92,7 +97,7 @@ def result_code(result: diffrax.RESULTS, z1: Array) -> Array:
             jnp.where(result == diffrax.RESULTS.max_steps_reached, ResultCode.MAX_STEPS, ResultCode.FAILED),
         ),
     )
-    return jnp.where(jnp.all(jnp.isfinite(z1)), code, ResultCode.FAILED).astype(jnp.int32)
+    return jnp.where(finite, code, ResultCode.FAILED).astype(jnp.int32)
 
 
 def muzzle_event(params: Params) -> diffrax.Event:
@@ -102,6 +107,21 @@ def muzzle_event(params: Params) -> diffrax.Event:
         lambda t, y, args, **kwargs: y[iy] - args.launcher.L_b,
         root_finder=optx.Newton(rtol=1e-12, atol=1e-15),
     )
+
+
+HUMP_STEPS = 4  # at least this many steps across a rail hump (M8)
+
+
+def max_step(params: Params):
+    """Largest solver step [s]: None without a hump; with one, tau / (HUMP_STEPS
+    v_max), v_max = sqrt(2 E / m) the speed bound of the stored energy
+    E = sum C U0^2 / 2, so that no step can jump over a hump (M8) whose few
+    centimetres the armature crosses in tens of microseconds."""
+    if params.hump.rails == "none":
+        return None
+    energy = jnp.sum(0.5 * params.circuit.C * params.circuit.U0**2)
+    v_max = jnp.sqrt(2.0 * energy / params.armature.m)
+    return params.hump.tau / (HUMP_STEPS * v_max)
 
 
 def solve_launch(
@@ -121,7 +141,7 @@ def solve_launch(
     core of `simulate`, the fits and the chaos measures. The trigger times are
     jump times; the muzzle is a terminal event; failures come back in
     `sol.result` (use `result_code`)."""
-    controller = diffrax.PIDController(rtol=rtol, atol=atol, jump_ts=params.circuit.t_trigger)
+    controller = diffrax.PIDController(rtol=rtol, atol=atol, jump_ts=params.circuit.t_trigger, dtmax=max_step(params))
     return diffrax.diffeqsolve(
         diffrax.ODETerm(vector_field),
         solver,
@@ -195,6 +215,6 @@ def simulate(
         lean_mean=lean_mean,
         lean_side=lean_side(lean_mean),
         num_steps=sol.stats["num_steps"],
-        result=result_code(sol.result, z1),
+        result=result_code(sol.result, z1, params),
     )
     return Solution(ts=ts, states=states, summary=summary)

@@ -1,0 +1,131 @@
+"""simulate(): symmetry, convergence, vmap, gradients, agreement with an
+independent implementation (MODEL.md M1-M9)."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxrail
+from jaxrail.params import DEG, Start
+
+SUMMARY_FIELDS = ("muzzle_velocity", "exit_time", "peak_current", "x_exit", "theta_exit", "wear_right", "wear_left")
+
+
+@pytest.fixture(scope="module")
+def no04():
+    return jaxrail.example(4)
+
+
+def test_mirrored_start_gives_mirrored_motion(no04):
+    """Starting from (-x0, -theta0) gives (-x, -theta) with the wears swapped (M4, M7)."""
+    p = no04.params
+    a = jaxrail.simulate(p, Start(x0=1e-4, theta0=0.1 * DEG))
+    b = jaxrail.simulate(p, Start(x0=-1e-4, theta0=-0.1 * DEG))
+    sa, sb = a.states, b.states
+    assert float(jnp.max(jnp.abs(sa.x))) > 1e-5  # there is motion to mirror
+    np.testing.assert_allclose(sb.x, -sa.x, rtol=0, atol=1e-9 * 1e-3)
+    np.testing.assert_allclose(sb.theta, -sa.theta, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(sb.W_1, sa.W_2, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(sb.W_2, sa.W_1, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(sb.y, sa.y, rtol=1e-12)
+    assert int(a.summary.lean_side) == -int(b.summary.lean_side) != 0
+
+
+def test_error_falls_as_tolerance_tightens():
+    """Against a tight-tolerance reference, the error of the axial results
+    falls steadily as rtol tightens (Tsit5 with the PID controller)."""
+    p = jaxrail.example(9).params  # wear and taper: the full vector field
+    s = jaxrail.example(9).start
+    ref = jaxrail.simulate(p, s, rtol=1e-11, atol=1e-11).summary
+    errors = []
+    for rtol in (1e-4, 1e-5, 1e-6, 1e-7, 1e-8):
+        out = jaxrail.simulate(p, s, rtol=rtol, atol=1e-10).summary
+        errors.append(abs(float(out.muzzle_velocity - ref.muzzle_velocity)) / float(ref.muzzle_velocity))
+    errors = np.array(errors)
+    assert errors[-1] < 1e-7
+    assert errors[0] > 10 * errors[-1]
+    slope = np.polyfit(np.log10([1e-4, 1e-5, 1e-6, 1e-7, 1e-8]), np.log10(np.maximum(errors, 1e-16)), 1)[0]
+    assert slope > 0.5, f"error ~ rtol^{slope:.2f}: does not converge"
+
+
+def test_vmap_over_starts_equals_a_loop(no04):
+    """jax.vmap of simulate over starts = a Python loop of single launches, to
+    solver accuracy. (XLA compiles the batched program with other round-off,
+    so the adaptive step sequences differ slightly: the gap is solver error and
+    shrinks with the tolerance, which the two tolerances here check.)"""
+    x0 = jnp.array([1e-4, -5e-5, 0.0, 2e-5])
+    th0 = jnp.array([0.1, 0.05, -0.1, 0.0]) * DEG
+    starts = Start(x0=x0, theta0=th0, v_x0=jnp.zeros(4), omega0=jnp.zeros(4))
+    gaps = {}
+    for rtol in (1e-6, 1e-9):
+
+        def run(s, rtol=rtol):
+            return jaxrail.simulate(no04.params, s, rtol=rtol, atol=1e-10, n_save=301).summary
+
+        batched = jax.vmap(run)(starts)
+        gap = 0.0
+        for j in range(4):
+            single = run(Start(x0=x0[j], theta0=th0[j]))
+            for name in ("muzzle_velocity", "exit_time", "peak_current"):
+                rel = abs(float(getattr(batched, name)[j] - getattr(single, name))) / abs(float(getattr(single, name)))
+                gap = max(gap, rel)
+                assert rel < 10 * rtol
+            np.testing.assert_allclose(batched.x_exit[j], single.x_exit, rtol=0, atol=1e3 * rtol * 1e-4)
+            assert int(batched.lean_side[j]) == int(single.lean_side)
+        gaps[rtol] = gap
+    assert gaps[1e-9] < 1e-2 * gaps[1e-6]
+
+
+def test_gradient_matches_finite_differences():
+    """d(muzzle velocity)/d(lambda, mu_d, U0) through the solver vs central differences."""
+    base = jaxrail.example(4).params
+
+    def v_muzzle(log_scale):
+        p = eqx.tree_at(
+            lambda p: (p.friction.lam, p.friction.mu_d, p.circuit.U0),
+            base,
+            (
+                base.friction.lam * jnp.exp(log_scale[0]),
+                base.friction.mu_d * jnp.exp(log_scale[1]),
+                base.circuit.U0 * jnp.exp(log_scale[2]),
+            ),
+        )
+        return jaxrail.simulate(p, Start(), rtol=1e-10, atol=1e-10, n_save=11).summary.muzzle_velocity
+
+    g = jax.grad(v_muzzle)(jnp.zeros(3))
+    h = 1e-4
+    fd = np.array([(v_muzzle(h * e) - v_muzzle(-h * e)) / (2 * h) for e in np.eye(3)])
+    assert np.all(np.abs(fd) > 1e-3)
+    np.testing.assert_allclose(g, fd, rtol=2e-4)
+
+
+def test_failures_come_back_as_codes(no04):
+    """No exception inside jit: too few steps, too short a time, a NaN."""
+    assert int(jaxrail.simulate(no04.params, no04.start, max_steps=50).summary.result) == jaxrail.ResultCode.MAX_STEPS
+    assert int(jaxrail.simulate(no04.params, no04.start, t_max=1e-3).summary.result) == jaxrail.ResultCode.NO_EXIT
+    bad = eqx.tree_at(lambda p: p.armature.m, no04.params, jnp.asarray(jnp.nan))
+    assert int(jaxrail.simulate(bad, no04.start).summary.result) == jaxrail.ResultCode.FAILED
+
+
+def test_reference_launch_matches_model_md():
+    """M9: the centred reference launch peaks near 520 kA, leaves after about
+    3.5 ms near 1.75 km/s."""
+    s = jaxrail.simulate(jaxrail.Params(), Start()).summary
+    assert 500e3 < float(s.peak_current) < 540e3
+    assert 3.3e-3 < float(s.exit_time) < 3.7e-3
+    assert 1700 < float(s.muzzle_velocity) < 1800
+    assert int(s.result) == jaxrail.ResultCode.MUZZLE
+
+
+@pytest.mark.parametrize("no", [4, 9])
+def test_agrees_with_independent_numpy_implementation(no):
+    """jaxrail against benchmarks/baselines/model_numpy.py (written separately
+    from MODEL.md with scipy's RK45): within 0.1% in muzzle velocity, exit time
+    and peak current."""
+    model_numpy = pytest.importorskip("benchmarks.baselines.model_numpy")
+    ref = model_numpy.solve_scipy(model_numpy.example_params(no), rtol=1e-9, atol=1e-10)
+    out = jaxrail.simulate(jaxrail.example(no).params, jaxrail.example(no).start, rtol=1e-9, atol=1e-10).summary
+    for name in ("muzzle_velocity", "exit_time", "peak_current"):
+        np.testing.assert_allclose(float(getattr(out, name)), ref[name], rtol=1e-3)
