@@ -109,7 +109,12 @@ def defaults() -> dict[str, dict[str, Any]]:
         out[section] = {}
         for key in keys:
             value = getattr(module, _FIELD.get((section, key), key))
-            out[section][key] = np.asarray(value).tolist() if hasattr(value, "shape") else value
+            if hasattr(value, "shape"):
+                value = np.asarray(value).tolist()
+                # module arrays with one value (M9) stay scalars, broadcast to K
+                if isinstance(value, list) and key != "t_trigger" and len(set(value)) == 1:
+                    value = value[0]
+            out[section][key] = value
     return out
 
 
