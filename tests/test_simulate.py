@@ -129,3 +129,19 @@ def test_agrees_with_independent_numpy_implementation(no):
     out = jaxrail.simulate(jaxrail.example(no).params, jaxrail.example(no).start, rtol=1e-9, atol=1e-10).summary
     for name in ("muzzle_velocity", "exit_time", "peak_current"):
         np.testing.assert_allclose(float(getattr(out, name)), ref[name], rtol=1e-3)
+
+
+def test_leaning_side_is_the_distance_weighted_mean_front_position(no04):
+    """M11: lean_mean = mean of x - eta_f sin(theta) over y in [0.8 L_b, L_b],
+    integrated with the solution; checked against a quadrature of a dense
+    trajectory."""
+    sol = jaxrail.simulate(no04.params, no04.start, n_save=20001)
+    s, arm = sol.states, no04.params.armature
+    x_front = np.asarray(s.x - arm.eta_f * jnp.sin(s.theta))
+    y = np.asarray(s.y)
+    L_b = float(no04.params.launcher.L_b)
+    keep = y >= 0.8 * L_b
+    mean = np.trapezoid(x_front[keep], y[keep]) / (y[keep][-1] - y[keep][0])
+    assert abs(mean) > 1e-6
+    np.testing.assert_allclose(float(sol.summary.lean_mean), mean, rtol=2e-3)
+    assert int(sol.summary.lean_side) == int(np.sign(mean))
