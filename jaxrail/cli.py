@@ -15,7 +15,7 @@ import os
 import sys
 from pathlib import Path
 
-COMMANDS = ["simulate", "config"]
+COMMANDS = ["simulate", "config", "ensemble", "examples"]
 
 EXIT_BAD_INPUT = 2
 
