@@ -15,7 +15,7 @@ import os
 import sys
 from pathlib import Path
 
-COMMANDS = ["simulate", "config", "ensemble", "examples"]
+COMMANDS = ["simulate", "config", "ensemble", "examples", "basin"]
 
 EXIT_BAD_INPUT = 2
 

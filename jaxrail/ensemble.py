@@ -254,11 +254,18 @@ def _idle(params, starts, pad):
 
 
 def run_launches(spec: EnsembleSpec, indices, *, chunk: int | None = None, devices=None, progress=None) -> dict:
-    """Per-launch outputs {name: array (len(indices), ...)} of the launches
-    `indices`. Each engine call gets exactly `per_device_batch(chunk, ...)`
-    launches on one device (short calls padded with idle launches), one
-    thread per local device. `chunk`: the ensemble's chunk size (default
-    len(indices)); `progress`: a tqdm bar to advance, or None."""
+    """Per-launch outputs {name: array (len(indices), ...)} of the ensemble's
+    launches `indices`. Each engine call gets exactly
+    `per_device_batch(chunk, ...)` launches on one device (short calls padded
+    with idle launches), one thread per local device. `chunk`: the
+    ensemble's chunk size (default len(indices)); `progress`: a tqdm bar to
+    advance, or None."""
+    return run_inputs(spec, spec.inputs, indices, chunk=chunk, devices=devices, progress=progress)
+
+
+def run_inputs(spec: EnsembleSpec, inputs_of, indices, *, chunk=None, devices=None, progress=None) -> dict:
+    """As `run_launches` for any inputs: `inputs_of(indices)` gives the SI
+    inputs {section.key: array} of those launches (a grid, say)."""
     import jax
     from jax.sharding import SingleDeviceSharding
 
@@ -272,7 +279,7 @@ def run_launches(spec: EnsembleSpec, indices, *, chunk: int | None = None, devic
 
     def call(device, part):
         padded = np.concatenate([part, np.full(size - len(part), part[-1])])
-        batch = apply_inputs(params, start, spec.inputs(padded))
+        batch = apply_inputs(params, start, inputs_of(padded))
         batch = _idle(*batch, np.arange(size) >= len(part))
         batch = jax.device_put(batch, SingleDeviceSharding(device))
         out = flatten_outputs(run_batch(*batch, **opts))

@@ -1,0 +1,350 @@
+"""Sensitivity of the lateral motion to the start: finite-time Lyapunov
+exponents from forward-mode tangents through the solver, twin trajectories to
+check them, and the basin map of the leaning side (MODEL.md M1, M6, M11).
+
+FTLE. The lateral state is l = (x, v_x, theta, omega) (M1). Forward-mode
+tangents (`jax.jvp` through `jaxrail.simulate.solve_launch` with
+`diffrax.ForwardMode`, one per basis direction of the start's l0) give the
+lateral block of the state-transition matrix Phi(t) = dl(t)/dl0 on a time
+grid. Lengths and speeds are made comparable by the norm
+|l|^2 = x^2 + (a theta)^2 + (v_x^2 + (a omega)^2) / omega_ref^2, with a the
+half contact length (a theta is the lateral displacement of the contact ends)
+and omega_ref = sqrt(2 k_r / m), the frequency of small lateral motion on the
+two always-closed rear contacts (M4). The FTLE is
+
+    lambda(t) = ln sigma_max(S Phi(t) S^-1) / t      [1/s]
+
+with S the diagonal of that norm: the growth rate of the most amplified start
+perturbation. A chaotic launch has lambda > 0 that settles as t grows.
+
+What the tangent leaves out. jvp differentiates the computed trajectory. The
+model's vector field jumps where the interferences Delta_f, Delta_r vanish at
+the first motion (M4), and that time moves with the lateral start through the
+static friction; the flow's derivative has a saltation term there that the
+tangent of the solver does not see. It is small (about 1% of |Phi| for No.04,
+tests/test_chaos.py); twin trajectories (`twin_growth`, two solves from starts
+h apart) include it.
+
+Basin map. `basin_map` runs a grid of (x0, theta0) through the ensemble
+engine and keeps the leaning side (M11) of each: the picture of how the final
+lean depends on the start.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import xarray as xr
+
+from jaxrail.params import Params, Start
+from jaxrail.simulate import solve_launch
+from jaxrail.state import index
+
+LATERAL = ("x", "v_x", "theta", "omega")
+_START_OF = {"x": "x0", "v_x": "v_x0", "theta": "theta0", "omega": "omega0"}
+
+
+def lateral_scales(params: Params, omega_ref: float | None = None) -> np.ndarray:
+    """Weights S of the lateral norm, (x, v_x, theta, omega) -> m-equivalents:
+    (1, 1/omega_ref, a, a/omega_ref); omega_ref [rad/s] defaults to
+    sqrt(2 k_r / m)."""
+    a = float(params.armature.a)
+    if omega_ref is None:
+        omega_ref = math.sqrt(2.0 * float(params.contact.k_r) / float(params.armature.m))
+    return np.array([1.0, 1.0 / omega_ref, a, a / omega_ref])
+
+
+def ftle_from_transition(phi, ts, scales=None) -> np.ndarray:
+    """lambda(t) = ln sigma_max(S Phi(t) S^-1) / t [1/s] of transition matrices
+    phi (n_t, d, d) at times ts (n_t,) [s], S = diag(scales) (default 1)."""
+    phi = np.asarray(phi, dtype=float)
+    ts = np.asarray(ts, dtype=float)
+    s = np.ones(phi.shape[-1]) if scales is None else np.asarray(scales, dtype=float)
+    scaled = s[:, None] * phi / s[None, :]
+    sigma = np.linalg.svd(scaled, compute_uv=False)[..., 0]
+    return np.log(sigma) / ts
+
+
+def tangent_ftle(vector_field, z0, args, ts, *, scales=None, solver=diffrax.Tsit5(), rtol=1e-10, atol=1e-12):
+    """FTLE of any ODE dz/dt = vector_field(t, z, args) from z0 at ts (from
+    t = 0): the full transition matrix from one jvp per basis direction
+    through diffrax (the machinery of `lateral_ftle`, on any system).
+    Returns (lambda (n_t,), Phi (n_t, d, d))."""
+    ts = jnp.asarray(ts, dtype=jnp.float64)
+    z0 = jnp.asarray(z0, dtype=jnp.float64)
+
+    def flow(z):
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(vector_field),
+            solver,
+            0.0,
+            ts[-1],
+            None,
+            z,
+            args,
+            stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
+            saveat=diffrax.SaveAt(ts=ts),
+            adjoint=diffrax.ForwardMode(),
+            max_steps=1_000_000,
+        )
+        return sol.ys
+
+    basis = jnp.eye(z0.shape[0])
+    tangents = jax.jit(jax.vmap(lambda v: jax.jvp(flow, (z0,), (v,))[1]))(basis)  # (d_in, n_t, d_out)
+    phi = np.moveaxis(np.asarray(tangents), 0, -1)  # (n_t, d_out, d_in)
+    return ftle_from_transition(phi, ts, scales), phi
+
+
+@dataclasses.dataclass
+class LateralFTLE:
+    """Result of `lateral_ftle` (numpy arrays, SI).
+
+    ts: times [s] (n_t,); lateral: (x, v_x, theta, omega) of the launch at
+    ts (n_t, 4); phi: lateral transition matrices dl(t)/dl0 (n_t, 4, 4);
+    scales: the norm's weights (4,); ftle: lambda(t) [1/s] (n_t,);
+    direction: the most amplified start direction at the last time, a unit
+    vector in the scaled norm (4,)."""
+
+    ts: np.ndarray
+    lateral: np.ndarray
+    phi: np.ndarray
+    scales: np.ndarray
+    ftle: np.ndarray
+    direction: np.ndarray
+
+    def growth(self, direction) -> np.ndarray:
+        """|S Phi(t) v| / |S v| for a start direction v (unscaled, (4,))."""
+        v = np.asarray(direction, dtype=float)
+        return np.linalg.norm(self.scales * (self.phi @ v), axis=-1) / np.linalg.norm(self.scales * v)
+
+
+def _lateral_indices(params: Params) -> jnp.ndarray:
+    k = params.circuit.n_modules
+    return jnp.array([index(k, name) for name in LATERAL])
+
+
+def _with_lateral(start: Start, l0) -> Start:
+    return Start(x0=l0[0], v_x0=l0[1], theta0=l0[2], omega0=l0[3])
+
+
+def _start_vector(start: Start) -> jnp.ndarray:
+    return jnp.stack([jnp.asarray(getattr(start, _START_OF[n]), jnp.float64) for n in LATERAL])
+
+
+def exit_time(params: Params, start: Start, *, rtol=1e-8, atol=1e-11, max_steps=200_000) -> float:
+    """Muzzle time [s] of a launch (for choosing a time grid inside it)."""
+    sol = jax.jit(
+        lambda p, s: solve_launch(p, s, saveat=diffrax.SaveAt(t1=True), rtol=rtol, atol=atol, max_steps=max_steps)
+    )(params, start)
+    return float(sol.ts[-1])
+
+
+def time_grid(params: Params, start: Start, n: int = 100, *, fraction: float = 0.98, **solver) -> np.ndarray:
+    """n times from T/n to `fraction` T, T the launch's muzzle time [s]."""
+    t_exit = exit_time(params, start, **solver)
+    return np.linspace(fraction * t_exit / n, fraction * t_exit, n)
+
+
+def _lateral_solution(params, start, ts, rtol, atol, max_steps):
+    idx = _lateral_indices(params)
+
+    def flow(l0):
+        sol = solve_launch(
+            params,
+            _with_lateral(start, l0),
+            saveat=diffrax.SaveAt(ts=ts),
+            rtol=rtol,
+            atol=atol,
+            max_steps=max_steps,
+            adjoint=diffrax.ForwardMode(),
+        )
+        return sol.ys[:, idx]
+
+    return flow
+
+
+def lateral_ftle(
+    params: Params,
+    start: Start,
+    ts,
+    *,
+    omega_ref: float | None = None,
+    rtol: float = 1e-8,
+    atol: float = 1e-11,
+    max_steps: int = 200_000,
+) -> LateralFTLE:
+    """FTLE of the lateral motion of one launch on the time grid ts [s]
+    (inside the launch: see `time_grid`), from four forward-mode tangents
+    through `solve_launch`. rtol, atol: the solver's tolerances (tighter than
+    an ensemble's: the tangent is only as good as the trajectory)."""
+    ts = jnp.asarray(ts, dtype=jnp.float64)
+    fn = jax.jit(_tangents_impl, static_argnames=("max_steps",))
+    lateral, tangents = fn(params, start, ts, rtol, atol, max_steps=max_steps)
+    lateral = np.asarray(lateral)
+    if not np.all(np.isfinite(lateral)):
+        raise ValueError("the launch ended (or failed) before the last time of the grid; use time_grid()")
+    phi = np.moveaxis(np.asarray(tangents), 0, -1)  # (n_t, 4 out, 4 in)
+    scales = lateral_scales(params, omega_ref)
+    ts_np = np.asarray(ts)
+    scaled = scales[:, None] * phi[-1] / scales[None, :]
+    _, _, vt = np.linalg.svd(scaled)
+    return LateralFTLE(
+        ts=ts_np,
+        lateral=lateral,
+        phi=phi,
+        scales=scales,
+        ftle=ftle_from_transition(phi, ts_np, scales),
+        direction=vt[0] * np.sign(vt[0][np.argmax(np.abs(vt[0]))]),
+    )
+
+
+def _tangents_impl(params, start, ts, rtol, atol, *, max_steps):
+    flow = _lateral_solution(params, start, ts, rtol, atol, max_steps)
+    l0 = _start_vector(start)
+    return jax.vmap(lambda v: jax.jvp(flow, (l0,), (v,)), out_axes=(None, 0))(jnp.eye(4))
+
+
+def twin_growth(
+    params: Params,
+    start: Start,
+    ts,
+    direction,
+    h: float = 1e-7,
+    *,
+    omega_ref: float | None = None,
+    rtol: float = 1e-8,
+    atol: float = 1e-11,
+    max_steps: int = 200_000,
+) -> np.ndarray:
+    """Growth |S (l_+(t) - l_-(t))| / |S (l_+(0) - l_-(0))| of twin
+    trajectories started h apart (in the scaled norm, [m]) along `direction`
+    (x, v_x, theta, omega), centred on `start`: the finite-difference check of
+    `LateralFTLE.growth`."""
+    scales = lateral_scales(params, omega_ref)
+    v = np.asarray(direction, dtype=float)
+    dl = 0.5 * h * v / np.linalg.norm(scales * v)
+    ts = jnp.asarray(ts, dtype=jnp.float64)
+    flow = jax.jit(
+        lambda p, s, l0: _lateral_solution(p, s, ts, rtol, atol, max_steps)(l0),
+    )
+    l0 = np.asarray(_start_vector(start))
+    plus = np.asarray(flow(params, start, jnp.asarray(l0 + dl)))
+    minus = np.asarray(flow(params, start, jnp.asarray(l0 - dl)))
+    return np.linalg.norm(scales * (plus - minus), axis=-1) / np.linalg.norm(scales * 2 * dl)
+
+
+# ---------------------------------------------------------------- basin map
+
+
+def basin_map(
+    scenario,
+    x0_values,
+    theta0_values,
+    *,
+    lanes: int | None = None,
+    chunk: int | None = None,
+    devices=None,
+    progress: bool = True,
+) -> xr.Dataset:
+    """Leaning side (M11) of every start on the grid x0_values [m] x
+    theta0_values [rad] (the scenario's v_x0, omega0), through the ensemble
+    engine. Returns a Dataset on (theta0, x0): lean_side (+1 right, -1 left,
+    0 none), lean_mean [m], wear_difference W_1 - W_2 [m], result, and the
+    gouging onset and its side when the engine reports them."""
+    from tqdm.auto import tqdm
+
+    from jaxrail.ensemble import EnsembleSpec, run_inputs
+
+    x0_values = np.asarray(x0_values, dtype=float)
+    theta0_values = np.asarray(theta0_values, dtype=float)
+    T, X = np.meshgrid(theta0_values, x0_values, indexing="ij")
+    n = X.size
+    spec = EnsembleSpec(scenario, 0, (), lanes)
+    start = scenario.config["start"]
+    grid = {
+        "start.x0": X.ravel(),
+        "start.theta0": T.ravel(),
+        "start.v_x0": np.full(n, float(start["v_x0"])),
+        "start.omega0": np.full(n, float(start["omega0"])),
+    }
+
+    def inputs_of(idx):
+        return {k: v[idx] for k, v in grid.items()}
+
+    import sys
+
+    with tqdm(total=n, desc=f"basin {scenario.name}", unit="launch", file=sys.stderr, disable=not progress) as bar:
+        out = run_inputs(spec, inputs_of, np.arange(n), chunk=chunk or n, devices=devices, progress=bar)
+    shape = X.shape
+
+    def grid_of(name):
+        return out[name].reshape(shape)
+
+    data = {
+        "lean_side": (("theta0", "x0"), grid_of("lean_side").astype(np.int8), {"flag_meanings": "left none right"}),
+        "lean_mean": (("theta0", "x0"), grid_of("lean_mean"), {"units": "m"}),
+        "wear_difference": (("theta0", "x0"), grid_of("wear_right") - grid_of("wear_left"), {"units": "m"}),
+        "muzzle_velocity": (("theta0", "x0"), grid_of("muzzle_velocity"), {"units": "m/s"}),
+        "result": (("theta0", "x0"), grid_of("result").astype(np.int8), {}),
+    }
+    if "gouge_onset" in out:
+        data["gouge_onset"] = (("theta0", "x0"), grid_of("gouge_onset").astype(np.int8), {})
+        data["gouge_side"] = (("theta0", "x0"), grid_of("gouge_side").astype(np.int8), {})
+    import json
+
+    from jaxrail import __version__
+
+    return xr.Dataset(
+        data,
+        coords={
+            "x0": ("x0", x0_values, {"units": "m"}),
+            "theta0": ("theta0", theta0_values, {"units": "rad"}),
+        },
+        attrs={
+            "title": f"jaxrail basin map of the leaning side, {scenario.name}",
+            "scenario": scenario.name,
+            "config_json": json.dumps(scenario.config),
+            "lanes": spec.lanes,
+            "jaxrail_version": __version__,
+        },
+    )
+
+
+def plot_basin(ds: xr.Dataset, path: str | Path, title: str | None = None) -> Path:
+    """The basin map as a PNG: leaning side over (x0 [mm], theta0 [deg])."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import ListedColormap
+
+    x = ds["x0"].values * 1e3
+    t = np.degrees(ds["theta0"].values)
+    side = ds["lean_side"].values.astype(float)
+    side[ds["result"].values != 0] = np.nan
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), constrained_layout=True)
+    cmap = ListedColormap(["#3b6fb6", "#d0d0d0", "#c8423b"])
+    ax = axes[0]
+    ax.pcolormesh(x, t, side, cmap=cmap, vmin=-1.5, vmax=1.5, shading="nearest")
+    ax.set_xlabel("x0 [mm]")
+    ax.set_ylabel("theta0 [deg]")
+    ax.set_title("leaning side: red right, blue left, grey none")
+    ax = axes[1]
+    lean = ds["lean_mean"].values * 1e6
+    lim = np.nanmax(np.abs(lean)) or 1.0
+    m = ax.pcolormesh(x, t, lean, cmap="RdBu_r", vmin=-lim, vmax=lim, shading="nearest")
+    fig.colorbar(m, ax=ax, label="mean front position, last 20% of the barrel [um]")
+    ax.set_xlabel("x0 [mm]")
+    ax.set_title("lean (M11)")
+    fig.suptitle(title or ds.attrs.get("title", "basin map"))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

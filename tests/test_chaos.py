@@ -1,0 +1,155 @@
+"""Chaos measures (jaxrail.chaos): FTLE of linear systems with known
+exponents, forward-mode tangents through the solver against twin
+trajectories, and the basin map of the leaning side."""
+
+import math
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxrail.chaos import (
+    basin_map,
+    ftle_from_transition,
+    lateral_ftle,
+    lateral_scales,
+    plot_basin,
+    tangent_ftle,
+    time_grid,
+    twin_growth,
+)
+from jaxrail.config import load_scenario
+from jaxrail.dynamics import vector_field
+from jaxrail.params import Start
+from jaxrail.state import index, initial_state
+
+
+def _linear(A):
+    A = jnp.asarray(A, dtype=jnp.float64)
+    return lambda t, z, args: A @ z
+
+
+def test_linear_spiral_has_its_growth_rate_as_exponent():
+    """dz/dt = [[a, -w], [w, a]] z: Phi = e^{at} R(wt), sigma_max = e^{at}
+    at every t, so the FTLE is a exactly."""
+    a, w = 0.7, 5.0
+    ts = np.linspace(0.1, 3.0, 12)
+    lam, phi = tangent_ftle(_linear([[a, -w], [w, a]]), jnp.array([1.0, 0.3]), None, ts)
+    np.testing.assert_allclose(lam, a, rtol=1e-7)
+    expected = np.exp(a * ts)[:, None, None] * np.array(
+        [[np.cos(w * ts), -np.sin(w * ts)], [np.sin(w * ts), np.cos(w * ts)]]
+    ).transpose(2, 0, 1)
+    np.testing.assert_allclose(phi, expected, rtol=1e-7, atol=1e-9)
+
+
+def test_non_normal_system_converges_to_the_largest_eigenvalue():
+    """Upper-triangular A with eigenvalues 0.5, -1: the FTLE is not 0.5 at
+    short times (transient growth of a non-normal matrix) but tends to it as
+    ln(sigma_max)/t = 0.5 + O(1/t), known in closed form from expm."""
+    import scipy.linalg
+
+    A = np.array([[0.5, 4.0], [0.0, -1.0]])
+    ts = np.array([0.2, 1.0, 5.0, 20.0])
+    lam, _ = tangent_ftle(_linear(A), jnp.array([0.0, 1.0]), None, ts)
+    exact = [np.log(np.linalg.svd(scipy.linalg.expm(A * t), compute_uv=False)[0]) / t for t in ts]
+    np.testing.assert_allclose(lam, exact, rtol=1e-6)
+    assert abs(lam[-1] - 0.5) < 0.1 < abs(lam[0] - 0.5)
+
+
+def test_scales_change_the_norm_not_the_asymptotic_rate():
+    phi = np.array([np.diag([np.exp(2.0 * t), np.exp(-t)]) for t in (1.0, 2.0)])
+    lam = ftle_from_transition(phi, [1.0, 2.0], scales=[3.0, 1e-3])
+    np.testing.assert_allclose(lam, 2.0, rtol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def short_no04():
+    sc = load_scenario(example=4, overrides=["launcher.L_b=0.5"])
+    ts = time_grid(sc.params, sc.start, 16, rtol=1e-9, atol=1e-12)
+    return sc, ts, lateral_ftle(sc.params, sc.start, ts, rtol=1e-9, atol=1e-12)
+
+
+def test_jvp_tangent_is_the_derivative_of_the_computed_trajectory():
+    """On a fixed step grid the solver is a smooth map of the start away from
+    the contacts' kinks, and central differences of twin trajectories converge
+    to the forward-mode tangent as h -> 0 (the first motion's saltation is
+    absent because the interferences are 0 here)."""
+    sc = load_scenario(example=4, overrides=["launcher.L_b=0.5", "contact.Delta_r=0"])
+    p = sc.params
+    k = p.circuit.n_modules
+    idx = jnp.array([index(k, n) for n in ("x", "v_x", "theta", "omega")])
+    ts = jnp.linspace(0.1e-3, 0.8e-3, 8)
+    steps = diffrax.StepTo(ts=jnp.linspace(0.0, 0.8e-3, 40001))
+
+    def flow(x0):
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(vector_field),
+            diffrax.Tsit5(),
+            0.0,
+            0.8e-3,
+            None,
+            initial_state(p, Start(x0=x0, theta0=sc.start.theta0)),
+            args=p,
+            stepsize_controller=steps,
+            saveat=diffrax.SaveAt(ts=ts),
+            adjoint=diffrax.ForwardMode(),
+            max_steps=50000,
+        )
+        return sol.ys[:, idx]
+
+    x0 = sc.start.x0
+    _, tangent = jax.jit(lambda x: jax.jvp(flow, (x,), (jnp.ones_like(x),)))(x0)
+    f = jax.jit(flow)
+    s = lateral_scales(p)
+    errors = []
+    for h in (1e-9, 1e-11):
+        fd = (f(x0 + h) - f(x0 - h)) / (2 * h)
+        errors.append(np.max(np.linalg.norm(s * (fd - tangent), axis=1) / np.linalg.norm(s * tangent, axis=1)))
+    assert errors[1] < 1e-5 and errors[1] < errors[0]
+
+
+def test_lateral_tangents_agree_with_twin_trajectories(short_no04):
+    """Adaptive twin trajectories 1e-7 m apart grow as the jvp tangent says.
+    Their central difference carries an O(h) error from the stiff contacts'
+    kinks (k_f = 2e8 N/m) and O(tol/h) from the adaptive steps; at rtol 1e-9
+    both together stay below 3% (they are at their smallest near this h)."""
+    sc, ts, r = short_no04
+    for direction in (np.array([1.0, 0, 0, 0]), np.array([0, 0, 1.0, 0]), r.direction / r.scales):
+        twin = twin_growth(sc.params, sc.start, ts, direction, 1e-7, rtol=1e-9, atol=1e-12)
+        jvp = r.growth(direction)
+        np.testing.assert_allclose(twin, jvp, rtol=0.03)
+        # the FTLE along the direction: |ln(twin/jvp)| / t
+        assert np.all(np.abs(np.log(twin / jvp)) / ts < math.log(1.03) / ts[0])
+
+
+def test_ftle_is_the_largest_growth(short_no04):
+    sc, ts, r = short_no04
+    sigma = np.exp(r.ftle * ts)
+    rng = np.random.default_rng(0)
+    for v in rng.normal(size=(20, 4)):
+        assert np.all(r.growth(v / r.scales) <= sigma * (1 + 1e-12))
+    np.testing.assert_allclose(r.growth(r.direction / r.scales)[-1], sigma[-1], rtol=1e-10)
+    assert np.all(np.isfinite(r.ftle)) and r.lateral.shape == (len(ts), 4)
+
+
+def test_grid_must_lie_inside_the_launch(short_no04):
+    sc, ts, _ = short_no04
+    with pytest.raises(ValueError, match="before the last time"):
+        lateral_ftle(sc.params, sc.start, np.array([ts[0], 2 * ts[-1]]), rtol=1e-9, atol=1e-12)
+
+
+def test_basin_map_is_mirror_symmetric(tmp_path):
+    """Mirrored starts give mirrored motion (M10 behaviour 2): the leaning
+    side at (-x0, -theta0) is the opposite of that at (x0, theta0)."""
+    sc = load_scenario(example=4, overrides=["launcher.L_b=0.5"])
+    x0 = np.array([-0.1e-3, -0.03e-3, 0.03e-3, 0.1e-3])
+    theta0 = np.radians([-0.1, 0.1])
+    ds = basin_map(sc, x0, theta0, lanes=4, devices=1, progress=False)
+    side = ds["lean_side"].values
+    assert side.shape == (2, 4) and np.all(ds["result"].values == 0)
+    np.testing.assert_array_equal(side, -side[::-1, ::-1])
+    np.testing.assert_allclose(ds["lean_mean"].values, -ds["lean_mean"].values[::-1, ::-1], rtol=1e-6, atol=1e-12)
+    png = plot_basin(ds, tmp_path / "basin.png")
+    assert png.stat().st_size > 1000
