@@ -7,30 +7,34 @@ one netCDF file (dimension `launch`): per-launch inputs, the engine's outputs
 and result codes; the resolved configuration, distributions, seed, solver
 settings and versions as attributes.
 
-Determinism. Launch j's inputs depend only on (seed, j) (`jaxrail.sampling`).
-The engine advances a fixed number of lanes and a launch's numbers depend only
-on its own inputs, never on its neighbours; every engine call has the same
-shape (a short call is padded with idle launches: uncharged capacitors, which
-the solver crosses in a few steps), so nothing is recompiled and every
-per-launch number is bit-identical whatever the chunk size, the number of
-local devices, a resume or a dask cluster. (XLA's CPU code for one lane
-count can round differently from another's, so `lanes` is part of the
-numerics, like rtol and atol: it is in the configuration hash.)
+Determinism. Launch j's inputs depend only on (seed, j) (`jaxrail.sampling`),
+and the engine computes each launch's numbers from its own inputs alone,
+bit-identically whatever its lane count or neighbours (`jaxrail.engine`). Every
+engine call of a run has the same shape (a short call is padded with idle
+launches: uncharged capacitors, which the solver crosses in a few steps), so
+nothing is recompiled. So every per-launch number is bit-identical whatever
+the chunk size, lanes, number of local devices, a resume or a dask cluster
+(tests/test_ensemble.py checks each).
 
 Resilience. A launch that fails (max steps, no exit, non-finite state) keeps
 its `result` code and the ensemble goes on. After each chunk its outputs are
-written atomically (temporary file + os.replace) into `<out>.partial/`; a run
-killed at any moment resumes (`resume=True`) from the completed chunks,
+written atomically (temporary file, fsync, os.replace) into `<out>.partial/`;
+a run killed at any moment resumes (`resume=True`) from the completed chunks,
 losing and repeating nothing, and refuses to if the configuration hash
-(resolved config, distributions, seed, solver, lanes, gouging thresholds)
+(resolved config, distributions, seed, solver settings, gouging thresholds)
 differs. The results file is written atomically, the checkpoint removed only
-after it.
+after it, and it holds nothing about how the run went (chunks, lanes,
+devices, times), so a resumed run writes the same bytes as an uninterrupted
+one.
 
-Scale-out. Local devices: one thread per `jax.local_devices()` entry, each
-call's inputs committed to its device (`jax.sharding.SingleDeviceSharding`);
-on CPU, `XLA_FLAGS=--xla_force_host_platform_device_count=N` makes N devices
-of the cores. Beyond one machine: chunks submitted to a `dask.distributed`
-client, gathered into the same file (docs/monte_carlo.md: Slurm).
+Scale-out. Local devices: each call is shared by `jax.local_devices()` (the
+engine's `devices`: a `jax.sharding.Mesh` under `shard_map`), the launches
+dealt round-robin; with an engine without devices, one thread per device with
+its inputs committed to it (`jax.sharding.SingleDeviceSharding`). On CPU,
+`JAX_NUM_CPU_DEVICES=N` (or XLA_FLAGS=--xla_force_host_platform_device_count=N)
+before Python starts makes N devices of the cores. Beyond one machine: chunks
+submitted to a `dask.distributed` client and gathered into the same file
+(docs/monte_carlo.md: Slurm).
 """
 
 from __future__ import annotations
@@ -93,7 +97,8 @@ class EnsembleSpec:
     scenario: the resolved scenario (its [solver] section gives rtol, atol,
     t_max, max_steps, method); seed: root of the launch keys;
     distributions: the varied inputs (`sampling.resolve_distributions`);
-    lanes: the engine's lane count (None: its default); thresholds: gouging
+    lanes: the engine's lane count (None: its default; speed only, so not
+    hashed); thresholds: gouging
     criterion thresholds (`jaxrail.gouging.Thresholds` keywords, SI), empty
     for the defaults."""
 
@@ -130,9 +135,23 @@ class EnsembleSpec:
             "solver": self.solver,
             "distributions": [d.to_dict() for d in self.distributions],
             "seed": self.seed,
-            "lanes": self.lanes,
-            "thresholds": dict(self.thresholds),
+            "thresholds": self.resolved_thresholds(),
         }
+
+    def resolved_thresholds(self) -> dict | None:
+        """Every gouging threshold in force (the given ones over the
+        defaults of `jaxrail.gouging.Thresholds`; v_g None means each
+        launch's v_cr), or None for an engine without the monitor."""
+        try:
+            from jaxrail.gouging import Thresholds
+        except ImportError:
+            return None
+        t = Thresholds(**dict(self.thresholds))
+        out = {}
+        for f in dataclasses.fields(t):
+            value = getattr(t, f.name)
+            out[f.name] = None if value is None else float(np.asarray(value))
+        return out
 
     def config_hash(self) -> str:
         text = json.dumps(self.fingerprint(), sort_keys=True, separators=(",", ":"))
@@ -166,7 +185,8 @@ class Ensemble:
 
 def _engine_options(spec: EnsembleSpec) -> dict:
     """Keyword arguments of `engine.run_batch` for this ensemble (only those
-    the engine takes: `lanes` and `thresholds` exist in the lane engine)."""
+    the engine takes: `lanes`, `thresholds` and `devices` exist in the lane
+    engine)."""
     import inspect
 
     from jaxrail.config import SOLVERS
@@ -183,12 +203,14 @@ def _engine_options(spec: EnsembleSpec) -> dict:
     accepted = inspect.signature(run_batch).parameters
     if "lanes" in accepted:
         opts["lanes"] = spec.lanes
+    if "devices" in accepted:
+        opts["devices"] = 1  # set per call by run_inputs
     if spec.thresholds:
         if "thresholds" not in accepted:
             raise ValueError("this engine has no gouging thresholds")
         from jaxrail.gouging import Thresholds
 
-        opts["thresholds"] = Thresholds(**spec.thresholds)
+        opts["thresholds"] = Thresholds(**dict(spec.thresholds))
     return opts
 
 
@@ -266,9 +288,6 @@ def run_launches(spec: EnsembleSpec, indices, *, chunk: int | None = None, devic
 def run_inputs(spec: EnsembleSpec, inputs_of, indices, *, chunk=None, devices=None, progress=None) -> dict:
     """As `run_launches` for any inputs: `inputs_of(indices)` gives the SI
     inputs {section.key: array} of those launches (a grid, say)."""
-    import jax
-    from jax.sharding import SingleDeviceSharding
-
     from jaxrail.engine import run_batch
 
     devices = _local_devices(devices)
@@ -277,24 +296,53 @@ def run_inputs(spec: EnsembleSpec, inputs_of, indices, *, chunk=None, devices=No
     opts = _engine_options(spec)
     params, start = spec.scenario.params, spec.scenario.start
 
-    def call(device, part):
-        padded = np.concatenate([part, np.full(size - len(part), part[-1])])
+    def batch_of(part, width):
+        padded = np.concatenate([part, np.full(width - len(part), part[-1])])
         batch = apply_inputs(params, start, inputs_of(padded))
-        batch = _idle(*batch, np.arange(size) >= len(part))
-        batch = jax.device_put(batch, SingleDeviceSharding(device))
-        out = flatten_outputs(run_batch(*batch, **opts))
+        return _idle(*batch, np.arange(width) >= len(part))
+
+    def done(out, count):
         if progress is not None:
-            progress.update(len(part))
-        return {k: v[: len(part)] for k, v in out.items()}
+            progress.update(count)
+        return out
 
-    parts = [indices[g : g + size] for g in range(0, len(indices), size)]
-    if len(devices) == 1 or len(parts) == 1:
-        results = [call(devices[0], part) for part in parts]
+    results = []
+    if "devices" in opts:
+        # the engine shares each call between the devices (contiguous blocks
+        # of `size`): deal the real launches round-robin so that every
+        # device gets its share and the idle padding is spread too
+        d = len(devices)
+        opts["devices"] = d
+        width = size * d
+        for g in range(0, len(indices), width):
+            part = indices[g : g + width]
+            slots = (np.arange(len(part)) % d) * size + np.arange(len(part)) // d
+            order = np.full(width, -1)
+            order[slots] = np.arange(len(part))
+            real = order >= 0
+            placed = np.where(real, part[np.maximum(order, 0)], part[-1])
+            batch = apply_inputs(params, start, inputs_of(placed))
+            batch = _idle(*batch, ~real)
+            out = flatten_outputs(run_batch(*batch, **opts))
+            results.append(done({k: v[slots] for k, v in out.items()}, len(part)))
     else:
-        from concurrent.futures import ThreadPoolExecutor
+        # an engine without devices: one thread per device, inputs committed to it
+        import jax
+        from jax.sharding import SingleDeviceSharding
 
-        with ThreadPoolExecutor(max_workers=len(devices), thread_name_prefix="jaxrail-device") as pool:
-            results = list(pool.map(call, [devices[i % len(devices)] for i in range(len(parts))], parts))
+        def call(device, part):
+            batch = jax.device_put(batch_of(part, size), SingleDeviceSharding(device))
+            out = flatten_outputs(run_batch(*batch, **opts))
+            return done({k: v[: len(part)] for k, v in out.items()}, len(part))
+
+        parts = [indices[g : g + size] for g in range(0, len(indices), size)]
+        if len(devices) == 1 or len(parts) == 1:
+            results = [call(devices[0], part) for part in parts]
+        else:
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(max_workers=len(devices), thread_name_prefix="jaxrail-device") as pool:
+                results = list(pool.map(call, [devices[i % len(devices)] for i in range(len(parts))], parts))
     return {k: np.concatenate([r[k] for r in results]) for k in results[0]}
 
 
@@ -314,7 +362,11 @@ def checkpoint_dir(out: str | Path) -> Path:
 
 
 def _atomic_write_bytes(path: Path, write) -> None:
+    """Write through a temporary file beside `path`, fsync, os.replace."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600 files
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
@@ -340,7 +392,7 @@ def _read_checkpoint(ckpt: Path, spec_hash: str, n: int) -> dict[tuple[int, int]
         raise ResumeError(
             f"{ckpt}: the checkpoint was made with a different configuration "
             f"(hash {str(info.get('config_hash'))[:12]} != {spec_hash[:12]}: config, distributions, seed, "
-            "solver, lanes or thresholds differ); refusing to resume"
+            "solver or gouging thresholds differ); refusing to resume"
         )
     chunks = {}
     for path in sorted(ckpt.iterdir()):
@@ -548,8 +600,7 @@ def ensemble_dataset(spec: EnsembleSpec, n: int, inputs: dict, outputs: dict, sp
         scenario=spec.scenario.name,
         n=n,
         seed=spec.seed,
-        lanes=spec.lanes,
-        thresholds_json=json.dumps(dict(spec.thresholds)),
+        gouging_thresholds_json=json.dumps(spec.resolved_thresholds()),
         solver=s["method"],
         rtol=float(s["rtol"]),
         atol=float(s["atol"]),

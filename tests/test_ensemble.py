@@ -52,7 +52,7 @@ def test_reference_file_is_complete(reference, scenario):
     assert ds.sizes["launch"] == N and ens.computed == N
     assert not checkpoint_dir(out).exists()
     assert_same_launches(ds, ens.dataset)
-    assert ds.attrs["seed"] == 5 and ds.attrs["lanes"] == LANES
+    assert ds.attrs["seed"] == 5
     assert json.loads(ds.attrs["config_json"]) == scenario.config
     dists = {d["name"]: d for d in json.loads(ds.attrs["distributions_json"])}
     assert dists["start.x0"]["kind"] == "normal" and dists["start.x0"]["args_si"] == pytest.approx([0, 1e-4])
@@ -64,9 +64,10 @@ def test_reference_file_is_complete(reference, scenario):
     assert set(np.unique(ds["lean_side"].values)) <= {-1, 0, 1}
 
 
-def test_chunk_size_changes_no_number(reference, scenario):
+@pytest.mark.parametrize("chunk, lanes", [(3, LANES), (16, 2)])
+def test_chunk_size_and_lanes_change_no_number(reference, scenario, chunk, lanes):
     ens, out = reference
-    other = run_ensemble(scenario, N, seed=5, chunk=3, lanes=LANES, devices=1, progress=False)
+    other = run_ensemble(scenario, N, seed=5, chunk=chunk, lanes=lanes, devices=1, progress=False)
     assert_same_launches(other.dataset, ens.dataset)
     assert other.dataset.attrs == ens.dataset.attrs
 
@@ -97,6 +98,26 @@ def test_failed_launches_are_flagged_and_the_rest_goes_on(reference):
     np.testing.assert_array_equal(ds["result"].values[~over], ResultCode.MUZZLE)
     for k in ("muzzle_velocity", "lean_mean", "num_steps", "x_exit"):
         np.testing.assert_array_equal(ds[k].values[~over], ref[k].values[~over], err_msg=k)
+
+
+def test_gouging_thresholds_reach_the_engine(reference, scenario):
+    """The short barrel stays below v_cr, so no launch gouges at the default
+    thresholds; with v_g and the pressure thresholds lowered some do, at the
+    speed and pressures asked for, and the configuration hash changes."""
+    pytest.importorskip("jaxrail.gouging")
+    ens, _ = reference
+    assert not ens.dataset["gouge_onset"].values.any()
+    low = {"v_g": 300.0, "p_contact": 1e5, "p_impact": 1e5}
+    ds = run_ensemble(scenario, 8, seed=5, chunk=8, lanes=LANES, devices=1, progress=False, thresholds=low).dataset
+    onset = ds["gouge_onset"].values.astype(bool)
+    assert onset.any()
+    assert json.loads(ds.attrs["gouging_thresholds_json"])["v_g"] == 300.0
+    assert ds.attrs["config_hash"] != ens.dataset.attrs["config_hash"]
+    # every onset is at or above v_g, on the side it reports, past a threshold
+    assert set(np.unique(ds["gouge_side"].values[onset])) <= {-1, 1}
+    severe = (ds["gouge_contact_pressure"].values >= 1e5) | (ds["gouge_impact_pressure"].values >= 1e5)
+    assert np.all(severe[onset])
+    assert np.all(ds["gouge_position"].values[onset] >= ds["gouge_y_at_v_g"].values[onset])
 
 
 def test_resume_of_a_finished_file(reference, scenario, tmp_path):
@@ -196,8 +217,8 @@ def test_sigkill_then_resume_gives_the_uninterrupted_file(reference, tmp_path):
     assert q.returncode == 2 and "different configuration" in stderr and "Traceback" not in stderr
     assert sorted(ckpt.glob("chunk-*.npz")) == kept
 
-    # resumed with another chunk size: only the missing launches are run
-    q = _cli([*args, "--resume", "--chunk", "8", "--json", "--no-progress"])
+    # resumed with another chunk size and lane count: only the missing launches are run
+    q = _cli([*args, "--resume", "--chunk", "8", "--lanes", "8", "--json", "--no-progress"])
     stdout, stderr = q.communicate(timeout=600)
     assert q.returncode == 0, stderr
     report = json.loads(stdout)

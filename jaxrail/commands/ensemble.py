@@ -69,7 +69,9 @@ def add_ensemble_args(p: argparse.ArgumentParser) -> None:
         help="keep the scenario's start instead of the default random x0, theta0 (unless --vary draws them)",
     )
     p.add_argument("--chunk", type=positive_int, help="launches per checkpoint and engine call (default 512)")
-    p.add_argument("--lanes", type=positive_int, help="engine lanes (default: the engine's; part of the numerics)")
+    p.add_argument(
+        "--lanes", type=positive_int, help="engine lanes (default: the engine's; changes the speed, no result)"
+    )
     p.add_argument(
         "--threshold",
         action="append",
