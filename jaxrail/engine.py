@@ -1,26 +1,431 @@
-"""Ensemble engine: many launches at once (interface; naive implementation).
+"""Ensemble engine: many launches on a fixed number of solver lanes.
 
 `run_batch(params, starts, ...)` takes a Params and a Start whose every leaf
-has a leading batch axis of length n (see `broadcast_batch`) and returns the
-per-launch Summary, batched. This first implementation is jit(vmap(simulate));
-the performance work of issue 6 replaces its inside, not its signature.
+has a leading batch axis of length n (see `broadcast_batch`) and returns a
+`BatchResult`: the per-launch `Summary` (as `simulate` gives it) and the
+per-launch gouging onset of MODEL.md M11 (`jaxrail.gouging.Onset`).
+
+How it works (docs/performance.md). `jit(vmap(diffeqsolve))` runs every
+launch in lockstep until the slowest is done, so launches that finish early
+idle, and vmap turns the solver's stage buffer into transposes and copies.
+Here one `lax.while_loop` advances `lanes` launches at once, one solver step
+per iteration, with diffrax's own pieces:
+
+- the solver's `step` (Tsit5 by default) on all lanes as one ODE whose state
+  is the (lanes, m) array of flat states and whose time is a (lanes, 1)
+  column, one time per lane: the Runge-Kutta stages are then contractions
+  over the stage axis of a contiguous buffer, and each lane's numbers are
+  bit-identical to a solve of that launch alone;
+- per lane, the PID controller's `adapt_step_size` with the trigger times as
+  jump times (M2), started as `diffeqsolve` starts it, so a launch takes
+  exactly the steps `simulate` takes;
+- the muzzle y = L_b (M6) located inside the final step on the solver's dense
+  interpolant by the Newton root find `simulate` uses.
+
+A lane that finishes writes its launch's results to that launch's slot and is
+refilled with the next launch of the batch. At every accepted step a lane
+updates its running quantities (peak current, max |x|, max |theta|, each the
+extremum over the step of the cubic Hermite interpolant of the step's end
+values and rates) and the gouging monitor (M11), so all of them are at solver
+resolution. A launch's numbers depend only on its own inputs, not on the lane
+count, the chunking or the other launches.
 """
 
 from __future__ import annotations
+
+import functools
 
 import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Int
 
+from jaxrail import gouging
+from jaxrail.dynamics import LEAN_START_FRACTION, vector_field
 from jaxrail.params import Params, Start
-from jaxrail.simulate import Summary, simulate
+from jaxrail.simulate import ResultCode, Summary, lean_side, max_step, muzzle_event
+from jaxrail.state import index, initial_state
+
+DEFAULT_LANES = 128  # launches advanced together; see docs/performance.md
+DIFFEQSOLVE_DT0 = 0.01  # [s] the first step diffeqsolve tries with dt0=None and a PIDController
 
 
 def broadcast_batch(tree, n: int):
     """Broadcast every array leaf of an unbatched `tree` (Params or Start) to a
     leading batch axis of length n; vary leaves afterwards with eqx.tree_at."""
     return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x), (n, *jnp.shape(x))), tree)
+
+
+class BatchResult(eqx.Module):
+    """Per-launch results of `run_batch`, every leaf with leading axis n.
+
+    summary: the `Summary` of each launch (its maxima are over the accepted
+    solver steps); gouging: the M11 onset of each launch
+    (`jaxrail.gouging.Onset`); num_accepted, num_rejected: accepted and
+    rejected solver steps (summary.num_steps is their sum, as diffrax counts).
+    """
+
+    summary: Summary
+    gouging: gouging.Onset
+    num_accepted: Int[Array, " n"]
+    num_rejected: Int[Array, " n"]
+
+
+def _lane_term() -> diffrax.ODETerm:
+    """The vector field of one launch (M1-M9)."""
+    return diffrax.ODETerm(vector_field)
+
+
+def _wide_vector_field(t, z, params):
+    """All lanes at once: t (lanes, 1) [s], z (lanes, m), params batched."""
+    return jax.vmap(vector_field)(t[:, 0], z, params)
+
+
+def _controller(rtol, atol, params: Params):
+    """The step-size controller of `simulate.solve_launch`: PID, the trigger
+    times as jump times (M2), the step bounded across a hump (M8)."""
+    return diffrax.PIDController(rtol=rtol, atol=atol, jump_ts=params.circuit.t_trigger, dtmax=max_step(params))
+
+
+def _start_lane(slot, params: Params, start: Start, *, solver, rtol, atol, t_max, thresholds):
+    """A fresh lane for one launch (unbatched), started as diffeqsolve starts.
+
+    A lane is a dict: slot (the launch's index in the batch; n when idle),
+    params, tprev, tnext [s] (the step to try next), z (flat state, M1),
+    sound (finite start and rate; else the launch fails at once),
+    first_step and fsal (the solver's FSAL state), controller_state,
+    made_jump, num_accepted, num_rejected, the running maxima peak_current
+    [A], max_abs_x [m], max_abs_theta [rad], and the gouging monitor (M11).
+    """
+    term = _lane_term()
+    z0 = initial_state(params, start)
+    controller = _controller(rtol, atol, params)
+    # diffeqsolve hands the controller its term wrapped (for the direction of
+    # integration), so PIDController's initial-step heuristic falls back to
+    # dt0 = 0.01 s (diffrax 0.7); starting the same way makes every launch
+    # take exactly `simulate`'s steps (tests/test_engine.py checks it).
+    tnext, controller_state = controller.init(
+        term, 0.0, t_max, z0, jnp.asarray(DIFFEQSOLVE_DT0), params, solver.func, solver.error_order(term)
+    )
+    tnext = jnp.minimum(tnext, t_max)
+    dz0 = vector_field(0.0, z0, params)
+    k = params.circuit.n_modules
+    return dict(
+        slot=jnp.asarray(slot, jnp.int32),
+        params=params,
+        tprev=jnp.asarray(0.0),
+        tnext=jnp.asarray(tnext, jnp.float64),
+        z=z0,
+        sound=jnp.all(jnp.isfinite(z0)) & jnp.all(jnp.isfinite(dz0)),
+        first_step=jnp.asarray(True),
+        fsal=jnp.zeros_like(z0),
+        controller_state=controller_state,
+        made_jump=jnp.asarray(False),
+        num_accepted=jnp.asarray(0, jnp.int32),
+        num_rejected=jnp.asarray(0, jnp.int32),
+        peak_current=jnp.sum(z0[k : 2 * k]),
+        max_abs_x=jnp.abs(z0[index(k, "x")]),
+        max_abs_theta=jnp.abs(z0[index(k, "theta")]),
+        monitor=gouging.monitor_init(0.0, z0, dz0, params, thresholds),
+    )
+
+
+def _clip_to_end(tprev, tnext, t1, t1_clip_floor, keep_step):
+    """As diffrax's integrate loop: round tnext to t1 within 100 ulp."""
+    clip = tnext > t1_clip_floor
+    tclip = jnp.where(keep_step, t1, tprev + 0.5 * (t1 - tprev))
+    return jnp.where(clip, tclip, tnext)
+
+
+def _adapt(tprev, tnext, z0, z1, y_error, params, controller_state, *, rtol, atol, t_max, t1_clip_floor, order):
+    """One lane's step-size decision, as diffeqsolve's loop makes it."""
+    y_error = jnp.where(jnp.isnan(y_error), jnp.inf, y_error)
+    controller = _controller(rtol, atol, params)
+    keep, tprev1, tnext1, made_jump, controller_state, result = controller.adapt_step_size(
+        tprev, tnext, z0, z1, params, y_error, order, controller_state
+    )
+    tprev1 = jnp.minimum(tprev1, t_max)
+    tnext1 = _clip_to_end(tprev1, tnext1, t_max, t1_clip_floor, keep)
+    iy = index(params.circuit.n_modules, "y")
+    L_b = params.launcher.L_b
+    # M6 muzzle: the event function y - L_b changes sign over an accepted step
+    crossed = keep & (jnp.sign(z1[iy] - L_b) != jnp.sign(z0[iy] - L_b))
+    return keep, tprev1, tnext1, made_jump, controller_state, result == diffrax.RESULTS.successful, crossed
+
+
+def _newton(fn, lower, upper, *, rtol: float, atol: float, max_steps: int = 256):
+    """Root of a scalar fn on [lower, upper] from `upper`: the iteration, clipping
+    and Cauchy termination of `optx.Newton(rtol, atol)` with optimistix's
+    default step budget (what diffeqsolve runs to locate an event), written
+    out so that it traces inside `shard_map`. Returns (root, converged)."""
+    eps = jnp.finfo(jnp.result_type(upper)).eps  # lineax's rcond for a 1x1 solve
+
+    def converged(y, f, diff):
+        return (jnp.abs(diff) / (atol + rtol * jnp.abs(y)) < 1.0) & (jnp.abs(f) / atol < 1.0)
+
+    def cond(carry):
+        y, f, diff, step = carry
+        return ~converged(y, f, diff) & (step < max_steps)
+
+    def body(carry):
+        y, _, _, step = carry
+        fx, jac = jax.jvp(fn, (y,), (jnp.ones_like(y),))
+        jac = jnp.where(jnp.abs(jac) > eps * jnp.abs(jac), jac, jnp.inf)
+        new_y = jnp.clip(jnp.clip(y - fx / jac, min=lower), max=upper)
+        return new_y, fx, y - new_y, step + 1
+
+    inf = jnp.full_like(upper, jnp.inf)
+    y, f, diff, _ = jax.lax.while_loop(cond, body, (upper, inf, inf, jnp.asarray(0)))
+    return y, converged(y, f, diff)
+
+
+def _exit_point(solver, params: Params, crossed, t0, t1, y0, y1, k):
+    """Muzzle time and state inside the step [t0, t1] (M6): the Newton root of
+    `simulate.muzzle_event`'s function on the solver's dense interpolant,
+    started at t1 and kept within the step, as diffeqsolve locates it; and
+    the rate there. A lane that did not cross solves t1 - t = 0 instead (one
+    Newton step), as diffeqsolve does."""
+    interp = solver.interpolation_cls(t0=t0, t1=t1, y0=y0, y1=y1, k=k)
+    event = muzzle_event(params)
+
+    def fn(t):
+        return jnp.where(crossed, event.cond_fn(t=t, y=interp.evaluate(t), args=params), t1 - t)
+
+    newton = event.root_finder
+    t_exit, found = _newton(fn, t0, t1, rtol=newton.rtol, atol=newton.atol)
+    z_exit = interp.evaluate(t_exit)
+    return t_exit, z_exit, vector_field(t_exit, z_exit, params), found
+
+
+def _hermite_extrema(q0, q1, m0, m1, h):
+    """Max and min over [0, h] of the cubic Hermite interpolant of values q0,
+    q1 and rates m0, m1 at the ends of a step of length h."""
+    a, b, d = h * m0, h * m1, q1 - q0
+    c2, c3 = 3.0 * d - 2.0 * a - b, a + b - 2.0 * d  # p(s) = q0 + a s + c2 s^2 + c3 s^3
+
+    def p(s):
+        return q0 + s * (a + s * (c2 + s * c3))
+
+    # p'(s) = a + 2 c2 s + 3 c3 s^2 = 0, roots by the stable quadratic formula
+    A, B, C = 3.0 * c3, 2.0 * c2, a
+    disc = B * B - 4.0 * A * C
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    qq = -0.5 * (B + jnp.where(B >= 0.0, sq, -sq))
+    safe = lambda x: jnp.where(x == 0.0, 1.0, x)  # noqa: E731
+    r1 = jnp.where(A != 0.0, qq / safe(A), jnp.where(B != 0.0, -C / safe(B), 0.0))
+    r2 = jnp.where(qq != 0.0, C / safe(qq), 0.0)
+    vals = [q0, q1]
+    for r in (r1, r2):
+        inside = (disc >= 0.0) & (r > 0.0) & (r < 1.0)
+        vals.append(jnp.where(inside, p(jnp.clip(r, 0.0, 1.0)), q0))
+    vals = jnp.stack(vals)
+    return jnp.max(vals), jnp.min(vals)
+
+
+def _track(lane: dict, keep, t_pt, z_pt, dz_pt, m0_z):
+    """Running maxima over the step from (tprev, z) to the accepted point."""
+    params = lane["params"]
+    k = params.circuit.n_modules
+    h = t_pt - lane["tprev"]
+
+    def extrema(take):
+        return _hermite_extrema(take(lane["z"]), take(z_pt), take(m0_z), take(dz_pt), h)
+
+    i_hi, _ = extrema(lambda v: jnp.sum(v[k : 2 * k]))
+    x_hi, x_lo = extrema(lambda v: v[index(k, "x")])
+    th_hi, th_lo = extrema(lambda v: v[index(k, "theta")])
+    upd = lambda new, old: jnp.where(keep, jnp.maximum(new, old), old)  # noqa: E731
+    return (
+        upd(i_hi, lane["peak_current"]),
+        upd(jnp.maximum(x_hi, -x_lo), lane["max_abs_x"]),
+        upd(jnp.maximum(th_hi, -th_lo), lane["max_abs_theta"]),
+    )
+
+
+def _summarise(lane: dict, code, t1, z1) -> tuple[Summary, gouging.Onset]:
+    params = lane["params"]
+    k = params.circuit.n_modules
+    at = lambda name: z1[index(k, name)]  # noqa: E731
+    lean_mean = at("lean") / ((1.0 - LEAN_START_FRACTION) * params.launcher.L_b)
+    summary = Summary(
+        muzzle_velocity=at("v_y"),
+        exit_time=t1,
+        peak_current=lane["peak_current"],
+        x_exit=at("x"),
+        theta_exit=at("theta"),
+        wear_right=at("W_1"),
+        wear_left=at("W_2"),
+        max_abs_x=lane["max_abs_x"],
+        max_abs_theta=lane["max_abs_theta"],
+        lean_mean=lean_mean,
+        lean_side=lean_side(lean_mean),
+        num_steps=lane["num_accepted"] + lane["num_rejected"],
+        result=code,
+    )
+    return summary, gouging.onset(lane["monitor"])
+
+
+def _where_lanes(mask, a, b):
+    """Per-lane select between two batched pytrees."""
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(jnp.reshape(mask, (-1,) + (1,) * (x.ndim - 1)), x, y), a, b)
+
+
+def _solve(
+    params: Params,
+    starts: Start,
+    *,
+    solver: diffrax.AbstractSolver,
+    rtol: float,
+    atol: float,
+    t_max: float,
+    max_steps: int,
+    lanes: int,
+    thresholds: gouging.Thresholds,
+) -> BatchResult:
+    """The engine's loop over a batch (traced inside `run_batch`)."""
+    n = jax.tree_util.tree_leaves(starts)[0].shape[0]
+    n_lanes = max(1, min(int(lanes), n))
+    t_max = jnp.asarray(t_max, dtype=jnp.float64)
+    t1_clip_floor = t_max
+    for _ in range(100):  # diffeqsolve's t1 - 100 ulp
+        t1_clip_floor = jnp.nextafter(t1_clip_floor, -jnp.inf)
+    order = solver.error_order(_lane_term())
+    wide_term = diffrax.ODETerm(_wide_vector_field)
+    opts = dict(solver=solver, rtol=rtol, atol=atol, t_max=t_max, thresholds=thresholds)
+
+    take = lambda tree, i: jax.tree_util.tree_map(lambda x: x[i], tree)  # noqa: E731
+    start_lanes = jax.vmap(lambda s, p, st: _start_lane(s, p, st, **opts))
+    first = jnp.arange(n_lanes, dtype=jnp.int32)
+    lanes0 = start_lanes(first, take(params, first), take(starts, first))
+
+    fsal_solver = (
+        jax.eval_shape(
+            lambda: solver.init(
+                wide_term, lanes0["tprev"][:, None], lanes0["tnext"][:, None], lanes0["z"], lanes0["params"]
+            )
+        )
+        is not None
+    )
+    summary_struct, onset_struct = jax.eval_shape(
+        lambda: _summarise(take(lanes0, 0), jnp.int32(0), jnp.float64(0), lanes0["z"][0])
+    )
+    out0 = jax.tree_util.tree_map(
+        lambda s: jnp.zeros((n, *s.shape), s.dtype), (summary_struct, onset_struct, jnp.int32(0), jnp.int32(0))
+    )
+    adapt = jax.vmap(lambda *a: _adapt(*a, rtol=rtol, atol=atol, t_max=t_max, t1_clip_floor=t1_clip_floor, order=order))
+    exit_point = jax.vmap(lambda *a: _exit_point(solver, *a), in_axes=(0, 0, 0, 0, 0, 0, 1))
+    track = jax.vmap(_track)
+    monitor_update = jax.vmap(lambda m, t, z, dz, p: gouging.monitor_update(m, t, z, dz, p, thresholds))
+    summarise = jax.vmap(_summarise)
+
+    def body(carry):
+        lane, out, next_slot = carry
+        params_ = lane["params"]
+        z1, y_error, dense, solver_state, solver_result = solver.step(
+            wide_term,
+            lane["tprev"][:, None],
+            lane["tnext"][:, None],
+            lane["z"],
+            params_,
+            (lane["first_step"], lane["fsal"]) if fsal_solver else None,
+            lane["made_jump"],
+        )
+        keep, tprev, tnext, made_jump, controller_state, ok, crossed = adapt(
+            lane["tprev"], lane["tnext"], lane["z"], z1, y_error, params_, lane["controller_state"]
+        )
+        ok = ok & (solver_result == diffrax.RESULTS.successful)
+        # the rate at the step's end: the solver's FSAL stage (Tsit5, Dopri5) or one more evaluation
+        fsal = solver_state[1] if fsal_solver else _wide_vector_field(lane["tnext"][:, None], z1, params_)
+
+        # the accepted point: the step's end, or the muzzle inside the step
+        def with_exit():
+            ext = exit_point(params_, crossed, lane["tprev"], lane["tnext"], dense["y0"], dense["y1"], dense["k"])
+            return _where_lanes(crossed, ext, (lane["tnext"], z1, fsal, jnp.ones_like(crossed)))
+
+        t_pt, z_pt, dz_pt, found = jax.lax.cond(
+            jnp.any(crossed), with_exit, lambda: (lane["tnext"], z1, fsal, jnp.ones_like(crossed))
+        )
+        h = lane["tnext"] - lane["tprev"]
+        m0_z = dense["k"][0] / h[:, None]  # rate at the step's start (after a jump: the new one)
+        peak_current, max_abs_x, max_abs_theta = track(lane, keep, t_pt, z_pt, dz_pt, m0_z)
+        monitor = monitor_update(lane["monitor"], t_pt, z_pt, dz_pt, params_)
+        keep_ = lambda new, old: _where_lanes(keep, new, old)  # noqa: E731
+        new = dict(
+            lane,
+            tprev=tprev,
+            tnext=tnext,
+            z=keep_(z1, lane["z"]),
+            first_step=keep_(jnp.zeros_like(keep), lane["first_step"]),
+            fsal=keep_(fsal, lane["fsal"]),
+            controller_state=controller_state,
+            made_jump=keep_(made_jump, lane["made_jump"]),
+            num_accepted=lane["num_accepted"] + keep.astype(jnp.int32),
+            num_rejected=lane["num_rejected"] + (~keep).astype(jnp.int32),
+            peak_current=peak_current,
+            max_abs_x=max_abs_x,
+            max_abs_theta=max_abs_theta,
+            monitor=keep_(monitor, lane["monitor"]),
+        )
+
+        # outcome of each lane
+        finite = jnp.all(jnp.isfinite(new["z"]), axis=1) & (jnp.all(jnp.isfinite(dz_pt), axis=1) | ~keep)
+        failed = ~ok | ~finite | ~lane["sound"] | (crossed & ~found)
+        num_steps = new["num_accepted"] + new["num_rejected"]
+        code = jnp.where(
+            failed,
+            ResultCode.FAILED,
+            jnp.where(crossed, ResultCode.MUZZLE, jnp.where(tprev >= t_max, ResultCode.NO_EXIT, ResultCode.MAX_STEPS)),
+        ).astype(jnp.int32)
+        done = (failed | crossed | (tprev >= t_max) | (num_steps >= max_steps)) & (lane["slot"] < n)
+        t_end = jnp.where(crossed, t_pt, tprev)
+        z_end = _where_lanes(crossed, z_pt, new["z"])
+
+        # finished launches write their slot (idle and running lanes write nowhere)
+        summary, onset = summarise(new, code, t_end, z_end)
+        where = jnp.where(done, lane["slot"], n)
+        put = lambda buf, val: buf.at[where].set(val, mode="drop")  # noqa: E731
+        out = jax.tree_util.tree_map(put, out, (summary, onset, new["num_accepted"], new["num_rejected"]))
+
+        # refill finished lanes with the next launches of the batch
+        def refill(args):
+            new, next_slot = args
+            rank = jnp.cumsum(done.astype(jnp.int32)) - 1
+            slot = jnp.where(done, next_slot + rank, new["slot"])
+            slot = jnp.minimum(slot, n).astype(jnp.int32)
+            fill = done & (slot < n)
+            safe = jnp.where(fill, slot, 0)
+            fresh = start_lanes(slot, take(params, safe), take(starts, safe))
+            new = _where_lanes(fill, fresh, new)
+            new = dict(new, slot=slot)
+            return new, (next_slot + jnp.sum(done)).astype(jnp.int32)
+
+        new, next_slot = jax.lax.cond(jnp.any(done), refill, lambda a: a, (new, next_slot))
+        return new, out, next_slot
+
+    def cond(carry):
+        return jnp.any(carry[0]["slot"] < n)
+
+    _, out, _ = jax.lax.while_loop(cond, body, (lanes0, out0, jnp.int32(n_lanes)))
+    summary, onset, num_accepted, num_rejected = out
+    return BatchResult(summary=summary, gouging=onset, num_accepted=num_accepted, num_rejected=num_rejected)
+
+
+def _pad(tree, n_to: int):
+    """Pad the batch axis to n_to by repeating the last launch."""
+
+    def pad(x):
+        extra = n_to - x.shape[0]
+        return x if extra == 0 else jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)])
+
+    return jax.tree_util.tree_map(pad, tree)
+
+
+def _n_devices(devices: int | None, n: int) -> int:
+    local = len(jax.local_devices())
+    d = local if devices is None else max(1, min(int(devices), local))
+    return max(1, min(d, n))
 
 
 @eqx.filter_jit
@@ -33,10 +438,41 @@ def run_batch(
     atol: float = 1e-9,
     t_max: float = 10e-3,
     max_steps: int = 16384,
-) -> Summary:
-    """Per-launch summaries of a batch of launches (leading axis n on every leaf)."""
+    lanes: int = DEFAULT_LANES,
+    thresholds: gouging.Thresholds = gouging.Thresholds(),
+    devices: int | None = None,
+) -> BatchResult:
+    """Per-launch results of a batch of launches (leading axis n on every leaf).
 
-    def one(p, s):
-        return simulate(p, s, solver=solver, rtol=rtol, atol=atol, t_max=t_max, max_steps=max_steps, n_save=401).summary
-
-    return jax.vmap(one)(params, starts)
+    params, starts: batched Params and Start (`broadcast_batch`); solver: an
+    explicit diffrax Runge-Kutta solver; rtol, atol, t_max [s], max_steps: as
+    `simulate` (max_steps counts the accepted and rejected steps of a launch);
+    lanes: launches advanced at once on each device (it changes no result,
+    only the speed); thresholds: the gouging criterion (M11); devices: how
+    many local devices share the batch (None: all; on CPU start Python with
+    `jax.config.update("jax_num_cpu_devices", 2)` or
+    XLA_FLAGS=--xla_force_host_platform_device_count=2 to use two cores).
+    Returns a BatchResult. A launch that fails is flagged by its
+    summary.result (a `ResultCode`) and does not affect the others; no
+    result depends on lanes, devices or how a study is cut into batches.
+    """
+    n = jax.tree_util.tree_leaves(starts)[0].shape[0]
+    d = _n_devices(devices, n)
+    solve = functools.partial(
+        _solve,
+        solver=solver,
+        rtol=rtol,
+        atol=atol,
+        t_max=t_max,
+        max_steps=max_steps,
+        lanes=lanes,
+        thresholds=thresholds,
+    )
+    if d == 1:
+        return solve(params, starts)
+    n_to = -(-n // d) * d
+    mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:d]), ("batch",))
+    spec = jax.sharding.PartitionSpec("batch")
+    sharded = jax.shard_map(solve, mesh=mesh, in_specs=(spec, spec), out_specs=spec, check_vma=False)
+    out = sharded(_pad(params, n_to), _pad(starts, n_to))
+    return jax.tree_util.tree_map(lambda x: x[:n], out)
