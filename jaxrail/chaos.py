@@ -17,13 +17,15 @@ two always-closed rear contacts (M4). The FTLE is
 with S the diagonal of that norm: the growth rate of the most amplified start
 perturbation. A chaotic launch has lambda > 0 that settles as t grows.
 
-What the tangent leaves out. jvp differentiates the computed trajectory. The
-model's vector field jumps where the interferences Delta_f, Delta_r vanish at
-the first motion (M4), and that time moves with the lateral start through the
-static friction; the flow's derivative has a saltation term there that the
-tangent of the solver does not see. It is small (about 1% of |Phi| for No.04,
-tests/test_chaos.py); twin trajectories (`twin_growth`, two solves from starts
-h apart) include it.
+What the tangent is. jvp differentiates the computed trajectory: on a fixed
+step grid, central differences of twin trajectories converge to it as h -> 0
+(tests/test_chaos.py). The flow itself is only piecewise smooth: the contact
+forces max(k delta, 0) have kinks (k_f = 2e8 N/m), and the vector field jumps
+where the interferences vanish at the first motion (M4; the jump is the same
+on both rear contacts, so it acts on the lateral motion only through the
+axial one). Twin trajectories a finite h apart (`twin_growth`) feel the kinks
+as well as the adaptive steps' noise; at h = 1e-7 m and rtol 1e-9 they agree
+with the tangent's growth within about 1-3%.
 
 Basin map. `basin_map` runs a grid of (x0, theta0) through the ensemble
 engine and keeps the leaning side (M11) of each: the picture of how the final

@@ -72,11 +72,11 @@ def short_no04():
 
 
 def test_jvp_tangent_is_the_derivative_of_the_computed_trajectory():
-    """On a fixed step grid the solver is a smooth map of the start away from
-    the contacts' kinks, and central differences of twin trajectories converge
-    to the forward-mode tangent as h -> 0 (the first motion's saltation is
-    absent because the interferences are 0 here)."""
-    sc = load_scenario(example=4, overrides=["launcher.L_b=0.5", "contact.Delta_r=0"])
+    """On a fixed step grid the solver is a smooth map of the start between
+    the rare starts where a stage crosses a contact's kink, and central
+    differences of twin trajectories converge to the forward-mode tangent as
+    h -> 0."""
+    sc = load_scenario(example=4, overrides=["launcher.L_b=0.5"])
     p = sc.params
     k = p.circuit.n_modules
     idx = jnp.array([index(k, n) for n in ("x", "v_x", "theta", "omega")])
@@ -104,10 +104,10 @@ def test_jvp_tangent_is_the_derivative_of_the_computed_trajectory():
     f = jax.jit(flow)
     s = lateral_scales(p)
     errors = []
-    for h in (1e-9, 1e-11):
+    for h in (1e-7, 1e-10):
         fd = (f(x0 + h) - f(x0 - h)) / (2 * h)
         errors.append(np.max(np.linalg.norm(s * (fd - tangent), axis=1) / np.linalg.norm(s * tangent, axis=1)))
-    assert errors[1] < 1e-5 and errors[1] < errors[0]
+    assert errors[1] < 1e-6 < errors[0]
 
 
 def test_lateral_tangents_agree_with_twin_trajectories(short_no04):
