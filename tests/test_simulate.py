@@ -38,10 +38,11 @@ def test_error_falls_as_tolerance_tightens():
     falls steadily as rtol tightens (Tsit5 with the PID controller)."""
     p = jaxrail.example(9).params  # wear and taper: the full vector field
     s = jaxrail.example(9).start
-    ref = jaxrail.simulate(p, s, rtol=1e-11, atol=1e-11).summary
+    # tolerances as arrays are traced, not static: one compilation for all
+    ref = jaxrail.simulate(p, s, rtol=jnp.asarray(1e-11), atol=jnp.asarray(1e-11)).summary
     errors = []
     for rtol in (1e-4, 1e-5, 1e-6, 1e-7, 1e-8):
-        out = jaxrail.simulate(p, s, rtol=rtol, atol=1e-10).summary
+        out = jaxrail.simulate(p, s, rtol=jnp.asarray(rtol), atol=jnp.asarray(1e-10)).summary
         errors.append(abs(float(out.muzzle_velocity - ref.muzzle_velocity)) / float(ref.muzzle_velocity))
     errors = np.array(errors)
     assert errors[-1] < 1e-7
@@ -62,7 +63,7 @@ def test_vmap_over_starts_equals_a_loop(no04):
     for rtol in (1e-6, 1e-9):
 
         def run(s, rtol=rtol):
-            return jaxrail.simulate(no04.params, s, rtol=rtol, atol=1e-10, n_save=301).summary
+            return jaxrail.simulate(no04.params, s, rtol=jnp.asarray(rtol), atol=jnp.asarray(1e-10), n_save=301).summary
 
         batched = jax.vmap(run)(starts)
         gap = 0.0
@@ -104,9 +105,13 @@ def test_gradient_matches_finite_differences():
 def test_failures_come_back_as_codes(no04):
     """No exception inside jit: too few steps, too short a time, a NaN."""
     assert int(jaxrail.simulate(no04.params, no04.start, max_steps=50).summary.result) == jaxrail.ResultCode.MAX_STEPS
-    assert int(jaxrail.simulate(no04.params, no04.start, t_max=1e-3).summary.result) == jaxrail.ResultCode.NO_EXIT
+    assert (
+        int(jaxrail.simulate(no04.params, no04.start, t_max=jnp.asarray(1e-3)).summary.result)
+        == jaxrail.ResultCode.NO_EXIT
+    )
     bad = eqx.tree_at(lambda p: p.armature.m, no04.params, jnp.asarray(jnp.nan))
-    assert int(jaxrail.simulate(bad, no04.start).summary.result) == jaxrail.ResultCode.FAILED
+    t_max = jnp.asarray(10e-3)  # an array: shares the compilation above
+    assert int(jaxrail.simulate(bad, no04.start, t_max=t_max).summary.result) == jaxrail.ResultCode.FAILED
 
 
 def test_reference_launch_matches_model_md():
