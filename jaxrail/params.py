@@ -100,7 +100,11 @@ class Contact(eqx.Module):
     """
 
     k_f: Scalar = _leaf(2e8)
-    k_r: Scalar = _leaf(1e6)
+    # 2e6, not M9's 1e6: the reference arm gives 1.98e6 (docs/geometry.md), and
+    # with 1e6 the worn armature pivots unstably about its loaded front contact
+    # to ~6 deg (2.7% arm strain) and M10's behaviours 2 and 3 fail
+    # (docs/model_notes.md, docs/paper_reproduction.md).
+    k_r: Scalar = _leaf(2e6)
     Delta_f: Scalar = _leaf(0.0)
     Delta_r: Scalar = _leaf(0.5e-3)
 

@@ -7,9 +7,9 @@ tenth of the tolerance in the same batches (rtol is batched, not static): the
 difference is the solver's error, and each behaviour must stand out of it by
 a wide margin.
 
-Where a behaviour does not come out of the model with MODEL.md M9's defaults,
-the test is marked xfail(strict=True) with the reason; docs/paper_reproduction.md
-has the numbers and the proposed change of default.
+Behaviours 2 and 3 need jaxrail's rear stiffness k_r = 2e6 N/m rather than
+M9's 1e6 (docs/model_notes.md): with 1e6 the worn armature pivots to ~6 deg
+about its loaded front contact; docs/paper_reproduction.md has the numbers.
 """
 
 import json
@@ -26,14 +26,6 @@ from jaxrail.simulate import Summary
 
 FINE = 10.0  # reference runs at rtol / FINE estimate the solver error
 REFERENCE_RUNS = (1, 2, 3, 4, 8)
-
-K_R_REASON = (
-    "M9's k_r = 1e6 N/m: the armature pivots about its loaded front contact (rear restoring moment "
-    "2 k_r (2a)^2 = 800 N m/rad < T (rho + eta_f) = 1340 N m/rad at peak current) to |theta| ~ 6 deg and "
-    "swings back before the muzzle; holds with contact.k_r = 2e6 (the geometry helper's 1.98e6), "
-    "see docs/paper_reproduction.md"
-)
-
 
 @pytest.fixture(scope="module")
 def all_runs():
@@ -138,7 +130,6 @@ def test_wear_launch_ends_leaning_to_the_worn_side(no, runs):
     assert c["other_closed"] == 0.0 and c["other_min_gap"] > 0.0
 
 
-@pytest.mark.xfail(strict=True, reason=K_R_REASON)
 @pytest.mark.parametrize("no", [4, 5, 6, 7])
 def test_wear_launch_leaning_front_contact_stays_tight(no, runs):
     c = paper.front_contact_at_exit(runs[no])
@@ -176,7 +167,6 @@ def test_hump_raises_the_lateral_amplitude(runs, fine):
     assert x8 - x4 > 10 * error, (x4, x8, error)
 
 
-@pytest.mark.xfail(strict=True, reason=K_R_REASON)
 def test_hump_raises_the_angular_amplitude(runs, fine):
     y_h = runs[8].scenario.config["hump"]["y_h"]
     t4, t8 = _after_hump(runs[4], y_h)[1], _after_hump(runs[8], y_h)[1]

@@ -65,7 +65,7 @@ def default_params() -> dict:
         "kappa_P": 1.0e-7,  # rear reaction N_P = kappa_P i^2 [N/A^2]
         # M4 contact
         "k_f": 2e8,  # [N/m]
-        "k_r": 1e6,  # [N/m]
+        "k_r": 2e6,  # [N/m] jaxrail's default (docs/model_notes.md), not M9's 1e6
         "Delta_f": 0.0,  # [m]
         "Delta_r": 0.5e-3,  # [m]
         # M5 friction
