@@ -32,7 +32,7 @@ import numpy as np  # noqa: E402
 
 from jaxrail.chaos import basin_map, lateral_ftle, plot_basin, time_grid, twin_growth  # noqa: E402
 from jaxrail.config import load_scenario  # noqa: E402
-from jaxrail.ensemble import run_ensemble  # noqa: E402
+from jaxrail.ensemble import code_digest, run_ensemble  # noqa: E402
 from jaxrail.io import write_netcdf_atomic  # noqa: E402
 from jaxrail.stats import summarize, summarize_sweep, sweep  # noqa: E402
 
@@ -178,7 +178,13 @@ def main(argv=None) -> int:
     args.figures.mkdir(parents=True, exist_ok=True)
     results_path = args.figures / "gouging_study.json"
     results = json.loads(results_path.read_text()) if results_path.exists() else {}
-    results.update(n=args.n, seed=args.seed)
+    no04 = load_scenario(example=4).config
+    results.update(
+        n=args.n,
+        seed=args.seed,
+        defaults={"contact.k_r": no04["contact"]["k_r"], "contact.k_f": no04["contact"]["k_f"]},
+        code_digest=code_digest(),
+    )
     timings = results.setdefault("wall_time_s", {})
 
     def save():

@@ -20,12 +20,12 @@ perturbation. A chaotic launch has lambda > 0 that settles as t grows.
 What the tangent is. jvp differentiates the computed trajectory: on a fixed
 step grid, central differences of twin trajectories converge to it as h -> 0
 (tests/test_chaos.py). The flow itself is only piecewise smooth: the contact
-forces max(k delta, 0) have kinks (k_f = 2e8 N/m), and the vector field jumps
-where the interferences vanish at the first motion (M4; the jump is the same
-on both rear contacts, so it acts on the lateral motion only through the
-axial one). Twin trajectories a finite h apart (`twin_growth`) feel the kinks
-as well as the adaptive steps' noise; at h = 1e-7 m and rtol 1e-9 they agree
-with the tangent's growth within about 1-3%.
+forces max(k delta, 0) have kinks (k_f = 2e8 N/m), which a Runge-Kutta step
+crosses only to the solver's accuracy, so the tangent carries a
+discretisation error there that shrinks with the tolerance. Against twin
+trajectories 1e-7 m apart (`twin_growth`, which follow the true flow) it is
+5-10% of the largest growth at rtol 1e-7, 1-2% at 1e-9 and under 1% at
+3e-10 for No.04; use tight tolerances (the default 1e-8 or below).
 
 Basin map. `basin_map` runs a grid of (x0, theta0) through the ensemble
 engine and keeps the leaning side (M11) of each: the picture of how the final

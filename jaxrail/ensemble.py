@@ -21,11 +21,11 @@ its `result` code and the ensemble goes on. After each chunk its outputs are
 written atomically (temporary file, fsync, os.replace) into `<out>.partial/`;
 a run killed at any moment resumes (`resume=True`) from the completed chunks,
 losing and repeating nothing, and refuses to if the configuration hash
-(resolved config, distributions, seed, solver settings, gouging thresholds)
-differs. The results file is written atomically, the checkpoint removed only
-after it, and it holds nothing about how the run went (chunks, lanes,
-devices, times), so a resumed run writes the same bytes as an uninterrupted
-one.
+(resolved config, distributions, seed, solver settings, gouging thresholds,
+and the source of the modules that compute a launch) differs. The results
+file is written atomically, the checkpoint removed only after it, and it
+holds nothing about how the run went (chunks, lanes, devices, times), so a
+resumed run writes the same bytes as an uninterrupted one.
 
 Scale-out. Local devices: each call is shared by `jax.local_devices()` (the
 engine's `devices`: a `jax.sharding.Mesh` under `shard_map`), the launches
@@ -40,6 +40,7 @@ submitted to a `dask.distributed` client and gathered into the same file
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -77,6 +78,31 @@ OUTPUT_ATTRS = {
     "num_steps": ("1", "solver steps, accepted and rejected"),
     "result": ("1", "result code of the launch"),
 }
+
+
+# Modules whose source decides the per-launch numbers (hashed into the
+# configuration hash, so a checkpoint is not resumed by changed code).
+NUMERICS_MODULES = (
+    "circuit", "contact", "dynamics", "engine", "friction", "gouging", "params",
+    "propulsion", "rails", "sampling", "simulate", "state", "wear",
+)  # fmt: skip
+
+
+@functools.lru_cache(maxsize=1)
+def code_digest() -> str:
+    """sha256 of the source of `NUMERICS_MODULES` (those that exist)."""
+    import importlib
+    import inspect
+
+    h = hashlib.sha256()
+    for name in NUMERICS_MODULES:
+        try:
+            module = importlib.import_module(f"jaxrail.{name}")
+        except ImportError:
+            continue
+        h.update(name.encode())
+        h.update(Path(inspect.getsourcefile(module)).read_bytes())
+    return h.hexdigest()
 
 
 def default_lanes() -> int:
@@ -135,6 +161,7 @@ class EnsembleSpec:
             "solver": self.solver,
             "distributions": [d.to_dict() for d in self.distributions],
             "seed": self.seed,
+            "code": code_digest(),
             "thresholds": self.resolved_thresholds(),
         }
 
@@ -392,7 +419,7 @@ def _read_checkpoint(ckpt: Path, spec_hash: str, n: int) -> dict[tuple[int, int]
         raise ResumeError(
             f"{ckpt}: the checkpoint was made with a different configuration "
             f"(hash {str(info.get('config_hash'))[:12]} != {spec_hash[:12]}: config, distributions, seed, "
-            "solver or gouging thresholds differ); refusing to resume"
+            "solver, gouging thresholds or the simulator's code differ); refusing to resume"
         )
     chunks = {}
     for path in sorted(ckpt.iterdir()):

@@ -2,8 +2,6 @@
 exponents, forward-mode tangents through the solver against twin
 trajectories, and the basin map of the leaning side."""
 
-import math
-
 import diffrax
 import jax
 import jax.numpy as jnp
@@ -64,11 +62,14 @@ def test_scales_change_the_norm_not_the_asymptotic_rate():
     np.testing.assert_allclose(lam, 2.0, rtol=1e-12)
 
 
+RTOL_TIGHT = 3e-10
+
+
 @pytest.fixture(scope="module")
 def short_no04():
     sc = load_scenario(example=4, overrides=["launcher.L_b=0.5"])
-    ts = time_grid(sc.params, sc.start, 16, rtol=1e-9, atol=1e-12)
-    return sc, ts, lateral_ftle(sc.params, sc.start, ts, rtol=1e-9, atol=1e-12)
+    ts = time_grid(sc.params, sc.start, 12, rtol=RTOL_TIGHT, atol=RTOL_TIGHT * 1e-3)
+    return sc, ts, lateral_ftle(sc.params, sc.start, ts, rtol=RTOL_TIGHT, atol=RTOL_TIGHT * 1e-3)
 
 
 def test_jvp_tangent_is_the_derivative_of_the_computed_trajectory():
@@ -110,18 +111,38 @@ def test_jvp_tangent_is_the_derivative_of_the_computed_trajectory():
     assert errors[1] < 1e-6 < errors[0]
 
 
-def test_lateral_tangents_agree_with_twin_trajectories(short_no04):
-    """Adaptive twin trajectories 1e-7 m apart grow as the jvp tangent says.
-    Their central difference carries an O(h) error from the stiff contacts'
-    kinks (k_f = 2e8 N/m) and O(tol/h) from the adaptive steps; at rtol 1e-9
-    both together stay below 3% (they are at their smallest near this h)."""
-    sc, ts, r = short_no04
-    for direction in (np.array([1.0, 0, 0, 0]), np.array([0, 0, 1.0, 0]), r.direction / r.scales):
-        twin = twin_growth(sc.params, sc.start, ts, direction, 1e-7, rtol=1e-9, atol=1e-12)
-        jvp = r.growth(direction)
-        np.testing.assert_allclose(twin, jvp, rtol=0.03)
-        # the FTLE along the direction: |ln(twin/jvp)| / t
-        assert np.all(np.abs(np.log(twin / jvp)) / ts < math.log(1.03) / ts[0])
+def _tangent_error(sc, ts, r, direction, rtol, h=1e-7):
+    """Largest |S (twin difference - Phi dl0)| / (sigma_max |S dl0|) over ts:
+    the tangent's error against twin trajectories h apart, relative to the
+    largest growth (a directional growth can pass near zero)."""
+    from jaxrail.chaos import _lateral_solution, _start_vector
+
+    flow = jax.jit(lambda l0: _lateral_solution(sc.params, sc.start, jnp.asarray(ts), rtol, rtol * 1e-3, 200_000)(l0))
+    v = np.asarray(direction, dtype=float)
+    dl = 0.5 * h * v / np.linalg.norm(r.scales * v)
+    l0 = np.asarray(_start_vector(sc.start))
+    diff = np.asarray(flow(jnp.asarray(l0 + dl))) - np.asarray(flow(jnp.asarray(l0 - dl)))
+    sigma = np.exp(r.ftle * ts)
+    return np.max(np.linalg.norm(r.scales * (diff - r.phi @ (2 * dl)), axis=1) / (sigma * h))
+
+
+def test_lateral_tangents_converge_to_twin_trajectories(short_no04):
+    """The jvp tangent is the derivative of the computed trajectory, which
+    steps across the contacts' kinks (k_f = 2e8 N/m) only to the solver's
+    accuracy; twin trajectories 1e-7 m apart follow the true flow. So the two
+    differ by a discretisation error that shrinks with the tolerance: 5-10%
+    of the largest growth at rtol 1e-7, under 1% at 3e-10 (the difference
+    hardly depends on h here: it is not the finite difference's)."""
+    sc, ts, tight = short_no04
+    loose = lateral_ftle(sc.params, sc.start, ts, rtol=1e-7, atol=1e-10)
+    for direction in (np.array([1.0, 0, 0, 0]), tight.direction / tight.scales):
+        e_loose = _tangent_error(sc, ts, loose, direction, 1e-7)
+        e_tight = _tangent_error(sc, ts, tight, direction, RTOL_TIGHT)
+        assert e_tight < 0.01 and e_tight < 0.5 * e_loose
+    # and the growth along a direction, from twin_growth, matches it
+    v = np.array([0, 0, 1.0, 0])
+    twin = twin_growth(sc.params, sc.start, ts, v, 1e-7, rtol=RTOL_TIGHT, atol=RTOL_TIGHT * 1e-3)
+    assert np.max(np.abs(twin - tight.growth(v)) / np.exp(tight.ftle * ts)) < 0.01
 
 
 def test_ftle_is_the_largest_growth(short_no04):
@@ -137,7 +158,7 @@ def test_ftle_is_the_largest_growth(short_no04):
 def test_grid_must_lie_inside_the_launch(short_no04):
     sc, ts, _ = short_no04
     with pytest.raises(ValueError, match="before the last time"):
-        lateral_ftle(sc.params, sc.start, np.array([ts[0], 2 * ts[-1]]), rtol=1e-9, atol=1e-12)
+        lateral_ftle(sc.params, sc.start, np.array([ts[0], 2 * ts[-1]]), rtol=1e-8, atol=1e-11)
 
 
 def test_basin_map_is_mirror_symmetric(tmp_path):

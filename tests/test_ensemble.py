@@ -92,7 +92,7 @@ def test_failed_launches_are_flagged_and_the_rest_goes_on(reference):
     budget = int(np.median(steps))
     sc = load_scenario(example=4, overrides=[*SHORT, f"solver.max_steps={budget}"])
     ds = run_ensemble(sc, N, seed=5, chunk=8, lanes=LANES, devices=1, progress=False).dataset
-    over = steps >= budget
+    over = steps > budget  # a launch needing exactly the budget still finishes
     assert over.any() and (~over).any()
     np.testing.assert_array_equal(ds["result"].values[over], ResultCode.MAX_STEPS)
     np.testing.assert_array_equal(ds["result"].values[~over], ResultCode.MUZZLE)
@@ -225,3 +225,50 @@ def test_sigkill_then_resume_gives_the_uninterrupted_file(reference, tmp_path):
     assert report["computed"] == N - done and report["completed"] == N
     assert not ckpt.exists()
     assert Path(out).read_bytes() == ref_out.read_bytes()
+
+
+# ------------------------------------------------------------- the CLI
+
+
+ENSEMBLE_KEYS = {
+    "n", "completed", "failed", "gouging_probability", "gouging_probability_ci", "lean_right_fraction",
+    "onset_position_quantiles", "wall_time", "trajectories_per_second", "mean_steps", "rtol", "atol",
+}  # fmt: skip
+
+
+def test_cli_json_contract_and_sweep(reference, capsys):
+    from jaxrail.cli import main
+
+    ens, _ = reference
+    common = ["ensemble", "--example", "4", "--set", SHORT[0], "--seed", "5", "--lanes", str(LANES), "--chunk", "8"]
+    assert main([*common, "--n", str(N), "--devices", "1", "--json", "--no-progress"]) == 0
+    report = json.loads(capsys.readouterr().out)  # exactly one JSON object on stdout
+    assert ENSEMBLE_KEYS <= set(report)
+    assert (report["n"], report["completed"], report["failed"]) == (N, N, 0)
+    assert report["mean_steps"] == pytest.approx(float(ens.dataset["num_steps"].values.mean()))
+    assert report["lean_right_fraction"] == pytest.approx(float(np.mean(ens.dataset["lean_side"].values == 1)))
+    assert len(report["gouging_probability_ci"]) == 2 and report["rtol"] == 1e-6 and report["atol"] == 1e-9
+
+    sweep = ["--n", "8", "--devices", "1", "--sweep", "friction.mu_d=0.04,0.06", "--json", "--no-progress"]
+    assert main([*common, *sweep]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["sweep_key"] == "friction.mu_d" and report["sweep_values"] == [0.04, 0.06]
+    assert report["n"] == [8, 8] and len(report["gouging_probability"]) == 2
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--vary", "start.x0_mm=gauss(0,1)"], "unknown distribution"),
+        (["--vary", "armature.m=normal(0.06,0.05)"], "armature.m"),
+        (["--threshold", "p_gouge=1e8"], "--threshold"),
+        (["--resume"], "--resume needs --out"),
+        (["--devices", "64"], "devices"),
+    ],
+)
+def test_cli_bad_input_is_one_line_exit_2(args, words, capsys):
+    from jaxrail.cli import main
+
+    code = main(["ensemble", "--example", "4", "--n", "200", "--no-progress", *args])
+    err = capsys.readouterr().err
+    assert code == 2 and words in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
