@@ -112,15 +112,21 @@ def probability_figure(points, xlabel: str, path: Path, title: str) -> None:
     med = np.array([q["onset_position_quantiles"]["0.5"] or np.nan for q in points], dtype=float)
     q05 = np.array([q["onset_position_quantiles"]["0.05"] or np.nan for q in points], dtype=float)
     q95 = np.array([q["onset_position_quantiles"]["0.95"] or np.nan for q in points], dtype=float)
-    ax.fill_between(x, q05, q95, color="C0", alpha=0.25, label="onset position 5-95%")
-    ax.plot(x, med, "o-", color="C0", label="median onset position")
+    if np.isfinite(med).any():
+        ax.fill_between(x, q05, q95, color="C0", alpha=0.25, label="onset position 5-95%")
+        ax.plot(x, med, "o-", color="C0", label="median onset position")
+        ax.legend(loc="upper left", fontsize=8)
+    else:
+        ax.text(0.5, 0.5, "no onset at any point", transform=ax.transAxes, ha="center", color="C0")
+        ax.set_yticks([])
     ax.set_xlabel(xlabel)
-    ax.set_ylabel("onset position y [m]")
+    ax.set_ylabel("onset position y [m]", color="C0")
     ax2 = ax.twinx()
-    ax2.plot(x, [q["lean_right_fraction"] for q in points], "s--", color="C2", label="lean right fraction")
+    ax2.plot(x, [q["lean_right_fraction"] for q in points], "s--", color="C2", label="lean right")
+    ax2.plot(x, [q["lean_none_fraction"] for q in points], "^:", color="C7", label="lean none (|mean| < 1 um)")
     ax2.set_ylim(0, 1)
-    ax2.set_ylabel("lean right fraction", color="C2")
-    ax.legend(loc="upper left", fontsize=8)
+    ax2.set_ylabel("fraction of launches")
+    ax2.legend(loc="upper right", fontsize=8)
     ax.grid(alpha=0.3)
     fig.suptitle(title)
     fig.savefig(path, dpi=90)
@@ -185,7 +191,8 @@ def main(argv=None) -> int:
         defaults={"contact.k_r": no04["contact"]["k_r"], "contact.k_f": no04["contact"]["k_f"]},
         code_digest=code_digest(),
     )
-    timings = results.setdefault("wall_time_s", {})
+    results.pop("wall_time_s", None)
+    timings = {}  # printed, not stored: a resumed part takes no time
 
     def save():
         results_path.write_text(json.dumps(results, indent=1) + "\n")
@@ -224,8 +231,11 @@ def main(argv=None) -> int:
 
     if "basin" not in args.skip:
         t0 = time.perf_counter()
+        # exactly symmetric grids, so mirrored starts are exact negatives
         x0 = np.linspace(-0.2e-3, 0.2e-3, args.basin)
+        x0 = 0.5 * (x0 - x0[::-1])
         theta0 = np.radians(np.linspace(-0.2, 0.2, args.basin))
+        theta0 = 0.5 * (theta0 - theta0[::-1])
         for no in (4, 8):
             sc = load_scenario(example=no)
             ds = basin_map(sc, x0, theta0)
@@ -248,7 +258,7 @@ def main(argv=None) -> int:
         results["ftle"] = ftle_figure(args.figures / "ftle.png")
         timings["ftle"] = time.perf_counter() - t0
         save()
-    print(json.dumps({k: results[k] for k in ("n", "seed", "wall_time_s")}))
+    print(json.dumps({"n": results["n"], "seed": results["seed"], "wall_time_s": timings}))
     return 0
 
 

@@ -458,6 +458,14 @@ def _missing_ranges(done, n: int, chunk: int) -> list[tuple[int, int]]:
 # ------------------------------------------------------------------ running
 
 
+def make_spec(scenario, seed, vary=(), *, default_starts=True, lanes=None, thresholds=None) -> EnsembleSpec:
+    """The EnsembleSpec `run_ensemble` runs for these arguments."""
+    from jaxrail.sampling import resolve_distributions
+
+    distributions = resolve_distributions(vary, default_starts)
+    return EnsembleSpec(scenario, int(seed), distributions, lanes, tuple((thresholds or {}).items()))
+
+
 def run_ensemble(
     scenario: Scenario,
     n: int,
@@ -490,15 +498,12 @@ def run_ensemble(
     """
     from tqdm.auto import tqdm
 
-    from jaxrail.sampling import resolve_distributions
-
     if not (isinstance(n, (int, np.integer)) and n >= 1):
         raise ValueError(f"n must be a positive integer, got {n!r}")
     if not (isinstance(chunk, (int, np.integer)) and chunk >= 1):
         raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
     n = int(n)
-    distributions = resolve_distributions(vary, default_starts)
-    spec = EnsembleSpec(scenario, int(seed), distributions, lanes, tuple((thresholds or {}).items()))
+    spec = make_spec(scenario, seed, vary, default_starts=default_starts, lanes=lanes, thresholds=thresholds)
     spec_hash = spec.config_hash()
     inputs = spec.inputs(np.arange(n))
     validate_inputs(scenario, {d.name: inputs[d.name] for d in spec.distributions})

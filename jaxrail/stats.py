@@ -187,16 +187,19 @@ def sweep(
     values = list(values)
     if not values:
         raise ConfigError(f"--sweep {key}: no values")
+    points = []
+    for value in values:
+        if isinstance(value, str):
+            point_vary = [v for v in vary if not _same_key(v, key)] + [parse_distribution(f"{key}={value}")]
+            points.append((scenario, point_vary))
+        else:
+            points.append((scenario.with_overrides({section: {sub: value}}, f"--sweep {key}"), list(vary)))
     points_dir = None if out is None else Path(str(out) + ".points")
     t0 = time.perf_counter()
+    if resume and out is not None and Path(out).exists() and not points_dir.exists():
+        return _finished_sweep(Path(out), points, key, values, n, seed, ensemble_options, t0)
     datasets, computed = [], 0
-    for i, value in enumerate(values):
-        if isinstance(value, str):
-            point_scenario = scenario
-            point_vary = [v for v in vary if not _same_key(v, key)] + [parse_distribution(f"{key}={value}")]
-        else:
-            point_scenario = scenario.with_overrides({section: {sub: value}}, f"--sweep {key}")
-            point_vary = list(vary)
+    for i, (point_scenario, point_vary) in enumerate(points):
         point_out = None if points_dir is None else points_dir / f"point{i:04d}.nc"
         ens = run_ensemble(
             point_scenario, n, seed, point_vary, out=point_out, resume=resume, progress=progress, **ensemble_options
@@ -208,6 +211,26 @@ def sweep(
         write_netcdf_atomic(combined, out)
         shutil.rmtree(points_dir, ignore_errors=True)
     return Ensemble(combined, computed, time.perf_counter() - t0, None if out is None else Path(out))
+
+
+def _finished_sweep(path: Path, points, key, values, n, seed, options, t0):
+    """A finished sweep file of the same points, or a ResumeError."""
+    from jaxrail.ensemble import Ensemble, ResumeError, load_ensemble, make_spec
+
+    ds = load_ensemble(path)
+    kw = {k: options[k] for k in ("default_starts", "lanes", "thresholds") if k in options}
+    expected = [make_spec(sc, seed, vary, **kw).config_hash() for sc, vary in points]
+    labels = [v if isinstance(v, str) else float(v) for v in values]
+    same = (
+        ds.attrs.get("sweep_key") == key
+        and json.loads(ds.attrs.get("sweep_values_json", "null")) == labels
+        and json.loads(ds.attrs.get("point_config_hashes_json", "null")) == expected
+    )
+    if not same:
+        raise ResumeError(f"{path} holds a sweep of another configuration; refusing to resume")
+    if ds.sizes["launch"] != n:
+        raise ResumeError(f"{path} holds {ds.sizes['launch']} launches per point, not {n}")
+    return Ensemble(ds, 0, time.perf_counter() - t0, path)
 
 
 def _same_key(v, key: str) -> bool:

@@ -112,7 +112,7 @@ def test_sweep_specs():
 def test_sweep_points_are_the_standalone_ensembles(tmp_path):
     """Each point of a sweep is exactly the ensemble of its own settings; the
     spread of the starts can be swept as a distribution."""
-    from jaxrail.ensemble import load_ensemble, run_ensemble
+    from jaxrail.ensemble import ResumeError, load_ensemble, run_ensemble
 
     sc = load_scenario(example=4, overrides=["launcher.L_b=0.3"])
     opts = dict(chunk=8, lanes=4, devices=1, progress=False)
@@ -129,6 +129,11 @@ def test_sweep_points_are_the_standalone_ensembles(tmp_path):
     np.testing.assert_array_equal(ds["in_start_x0"].values[0], ds["in_start_x0"].values[1])
     # less friction, faster launch
     assert ds["muzzle_velocity"].values[0].mean() > ds["muzzle_velocity"].values[1].mean()
+    # a finished sweep resumes without recomputing; another one is refused
+    again = sweep(sc, "friction.mu_d", [0.04, 0.06], 8, seed=2, out=out, resume=True, **opts)
+    assert again.computed == 0 and again.dataset.identical(ds)
+    with pytest.raises(ResumeError, match="another configuration"):
+        sweep(sc, "friction.mu_d", [0.04, 0.07], 8, seed=2, out=out, resume=True, **opts)
     points = summarize_sweep(ds)
     assert [p["sweep_value"] for p in points] == [0.04, 0.06] and all(p["completed"] == 8 for p in points)
 

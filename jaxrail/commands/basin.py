@@ -61,8 +61,12 @@ def run(args) -> int:
     from jaxrail.cli import InputError, print_json
     from jaxrail.config import ConfigError
 
-    x0 = np.linspace(args.x0_mm[0], args.x0_mm[1], args.x0_mm[2]) * 1e-3
-    theta0 = np.radians(np.linspace(args.theta0_deg[0], args.theta0_deg[1], args.theta0_deg[2]))
+    def grid(lo, hi, n):
+        g = np.linspace(lo, hi, n)
+        return 0.5 * (g - g[::-1]) if lo == -hi else g  # a centred grid: exact mirror pairs
+
+    x0 = grid(*args.x0_mm) * 1e-3
+    theta0 = np.radians(grid(*args.theta0_deg))
     t0 = time.perf_counter()
     try:
         ds = basin_map(scenario, x0, theta0, lanes=args.lanes, devices=args.devices, progress=not args.no_progress)
