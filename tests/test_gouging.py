@@ -104,8 +104,10 @@ def test_closing_speed_interpolated_to_the_closing():
 
 def mirrored_pair():
     """No.08 (a hump on both rails at the critical-velocity position) from its
-    start and from the mirrored start."""
-    sc = jaxrail.example(8)
+    start and from the mirrored start, with M9's k_r = 1e6: with it this start
+    gouges (with the default 2e6 it is one of No.08's ~80% that do not), and
+    these tests are about the monitor, which needs an onset to look at."""
+    sc = jaxrail.load_scenario(example=8, overrides=["contact.k_r=1e6"])
     params = engine.broadcast_batch(sc.params, 2)
     s = sc.start
     starts = engine.broadcast_batch(Start(), 2)

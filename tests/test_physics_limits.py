@@ -162,7 +162,8 @@ def test_armature_sticks_until_propulsion_beats_static_friction():
     sol = jaxrail.simulate(p, Start(), rtol=1e-10, atol=1e-10, n_save=20001)
     v, i = np.asarray(sol.states.v_y), np.asarray(sol.states.current)
     first = np.argmax(v > 0)
-    mu_s, kr, dr, kp, Lp = 0.25, 1e6, 0.5e-3, 1e-7, 0.45e-6
+    mu_s, kr, dr = float(p.friction.mu_s), float(p.contact.k_r), float(p.contact.Delta_r)
+    kp, Lp = float(p.armature.kappa_P), float(p.launcher.L_prime)
     i_break = np.sqrt(mu_s * 2 * kr * dr / (0.5 * Lp - 2 * mu_s * kp))
     assert np.all(np.asarray(sol.states.y)[:first] == 0.0)
     assert i[first - 1] <= i_break <= i[first]
