@@ -15,7 +15,7 @@ import os
 import sys
 from pathlib import Path
 
-COMMANDS = ["simulate", "config", "ensemble", "examples", "basin"]
+COMMANDS = ["simulate", "config", "ensemble", "examples", "basin", "fit", "synth"]
 
 EXIT_BAD_INPUT = 2
 
@@ -88,5 +88,7 @@ def main(argv=None) -> int:
         return EXIT_BAD_INPUT
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # `python -m jaxrail.cli`: use the package's module, not a second copy
+    from jaxrail.cli import main as _main
+
+    sys.exit(_main())

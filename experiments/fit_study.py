@@ -1,0 +1,280 @@
+"""Identifiability and recovery study of the K_w, lambda fit (docs/fitting.md).
+
+    python experiments/fit_study.py [--sections sens,recover,refits,profile,cost,raw] [--seeds 4] [--out DIR]
+
+Sections (each appends its results to DIR/fit_study.json, written atomically):
+- sens:    sensitivities of current and arrival times to K_w, lambda, x0,
+           theta0 at No.04 (Jacobian of whitened residuals), the Fisher
+           information and the standard errors with the start known, as
+           nuisance with prior, without prior, and the ensemble (model-error)
+           alternative, linearised and by sampling starts from the prior;
+- recover: default fits (starts as nuisance) and known-start fits of
+           synthetic No.04 data, truth as in M9 and perturbed (K_w x1.5,
+           lambda x0.8), 2 kA / 0.5 us noise, 12 probes, several seeds;
+- refits:  Laplace standard errors against the scatter of refits of
+           resampled noise (with and without resampling the start);
+- profile: the loss profile along K_w against the Laplace quadratic;
+- cost:    wall time of a gradient (reverse, forward) against a forward solve;
+- raw:     the same fit from raw Rogowski and B-dot traces.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrail import fit, synth
+from jaxrail.cli import enable_compilation_cache
+from jaxrail.config import load_scenario
+from jaxrail.diagnostics import integrate_rogowski, pick_arrivals, write_csv_atomic
+
+CURRENT_NOISE, ARRIVAL_NOISE, N_PROBES = 2e3, 0.5e-6, 12
+TRUTHS = {"M9": {}, "perturbed": {"wear": {"K_w": 0.075}, "friction": {"lambda": 0.008}}}
+
+
+def measurements(s, sigma_i=CURRENT_NOISE, sigma_t=ARRIVAL_NOISE, current=None, arrivals=None):
+    current = s.current if current is None else current
+    arrivals = s.arrivals if arrivals is None else arrivals
+    return fit.Measurements(
+        jnp.asarray(current.t),
+        jnp.asarray(current.current),
+        jnp.asarray(arrivals.positions),
+        jnp.asarray(arrivals.times),
+        jnp.asarray(sigma_i),
+        jnp.asarray(sigma_t),
+    )
+
+
+def log(msg):
+    print(msg, file=sys.stderr, flush=True)
+
+
+def section_sens(base) -> dict:
+    s = synth.synthesize(base, current_noise=0.0, arrival_noise=0.0, n_probes=N_PROBES)
+    data = measurements(s)
+    problem = fit.make_problem(base, data, ("K_w", "lambda"), starts="prior")
+    J = np.asarray(fit.jacobian(jnp.zeros(4), problem))
+    n_i = int(problem.data.current.shape[0])
+    Jd = J[: n_i + N_PROBES]  # data rows only (no prior rows)
+    names = problem.names
+    per = {}
+    for k, n in enumerate(names):
+        per[n] = {
+            "unit": "log" if problem.refs[k].log else f"{problem.refs[k].scale:g} (prior sigma)",
+            "max_abs_dI_A": float(np.max(np.abs(Jd[:n_i, k])) * CURRENT_NOISE),
+            "max_abs_dt_us": float(np.max(np.abs(Jd[n_i:, k])) * ARRIVAL_NOISE * 1e6),
+            "dt_us_per_probe": (Jd[n_i:, k] * ARRIVAL_NOISE * 1e6).tolist(),
+            "fisher_current": float(np.sum(Jd[:n_i, k] ** 2)),
+            "fisher_arrivals": float(np.sum(Jd[n_i:, k] ** 2)),
+        }
+    F = Jd.T @ Jd
+    prior = np.diag([0.0, 0.0, 1.0, 1.0])
+
+    def se(M, idx):
+        C = np.linalg.inv(M[np.ix_(idx, idx)])
+        s_ = np.sqrt(np.diag(C))
+        return {names[i]: float(v) for i, v in zip(idx, s_)}, float(C[0, 1] / (s_[0] * s_[1]))
+
+    known, corr_known = se(F, [0, 1])
+    nuis_prior, corr_prior = se(F + prior, [0, 1, 2, 3])
+    nuis_free, _ = se(F + 1e-12 * np.eye(4), [0, 1, 2, 3])
+    # ensemble alternative, linearised: prediction spread over the start prior as
+    # model error, Sigma = I + J_s J_s^T (whitened), for (K_w, lambda)
+    Js, Jp = Jd[:, 2:], Jd[:, :2]
+    Sigma = np.eye(Jd.shape[0]) + Js @ Js.T
+    Fe = Jp.T @ np.linalg.solve(Sigma, Jp)
+    Ce = np.linalg.inv(Fe)
+    ens_lin = {n: float(v) for n, v in zip(names[:2], np.sqrt(np.diag(Ce)))}
+    # the same spread by sampling starts x0 ~ N(0, 0.1 mm), theta0 ~ N(0, 0.1 deg)
+    rng = np.random.default_rng(0)
+    draws = rng.standard_normal((32, 2))
+    preds = []
+    zero = jnp.zeros(4)
+    for d in draws:
+        theta = zero.at[2].set(d[0] - float(base.start.x0) / problem.refs[2].scale)
+        theta = theta.at[3].set(d[1] - float(base.start.theta0) / problem.refs[3].scale)
+        p = fit.predict_jit(problem, theta)
+        preds.append(np.asarray(p.arrivals))
+    preds = np.array(preds)
+    spread = preds.std(axis=0, ddof=1) * 1e6
+    mean_shift = (preds.mean(axis=0) - np.asarray(s.clean_arrivals)) * 1e6
+    return {
+        "scenario": "No.04",
+        "positions_m": s.arrivals.positions.tolist(),
+        "n_current": n_i,
+        "per_parameter": per,
+        "fisher": F.tolist(),
+        "se_log_known_starts": known,
+        "corr_known_starts": corr_known,
+        "se_nuisance_with_prior": nuis_prior,
+        "corr_K_w_lambda_nuisance_with_prior": corr_prior,
+        "se_nuisance_without_prior": nuis_free,
+        "se_ensemble_model_error_linearised": ens_lin,
+        "arrival_spread_us_over_start_prior_N(0,sigma)": spread.tolist(),
+        "ensemble_mean_minus_No04_arrival_us": mean_shift.tolist(),
+    }
+
+
+def one_fit(base, truth_name, seed, starts):
+    truth = base.with_overrides(TRUTHS[truth_name]) if TRUTHS[truth_name] else base
+    s = synth.synthesize(truth, current_noise=CURRENT_NOISE, arrival_noise=ARRIVAL_NOISE, n_probes=N_PROBES, seed=seed)
+    problem = fit.make_problem(base, measurements(s), ("K_w", "lambda"), starts=starts)
+    r = fit.fit(problem, progress=False, scan=fit.DEFAULT_SCAN)
+    row = {"truth": truth_name, "seed": seed, "starts": starts, **r.to_dict()}
+    for n in ("K_w", "lambda"):
+        t = s.truth[n]
+        row[f"{n}_true"] = t
+        row[f"{n}_error_pct"] = 100 * (r.estimates[n] / t - 1)
+        row[f"{n}_z_log"] = float(np.log(r.estimates[n] / t) / r.std_errors_log[n])
+        row[f"{n}_z_log_local"] = float(np.log(r.estimates[n] / t) / r.std_errors_local[n])
+    iv = r.scan["intervals"]["K_w"]
+    for level in ("68", "95"):
+        lo, hi = iv[level]["low"], iv[level]["high"]
+        row[f"K_w_in_{level}"] = bool((lo is None or lo <= s.truth["K_w"]) and (hi is None or s.truth["K_w"] <= hi))
+    return row, problem, r
+
+
+RECOVER_RUNS = [("perturbed", "prior", s) for s in range(3)] + [("M9", "prior", s) for s in range(2)]
+RECOVER_RUNS += [("perturbed", "known", s) for s in range(2)]
+
+
+def section_recover(base, seeds, out) -> list:
+    rows = []
+    for truth_name, starts, seed in RECOVER_RUNS:
+        if seed < seeds:
+            t0 = time.perf_counter()
+            row, _, _ = one_fit(base, truth_name, seed, starts)
+            rows.append(row)
+            se = row["std_errors_relative"]
+            log(
+                f"recover {truth_name} {starts} seed {seed}: "
+                f"K_w {row['K_w_error_pct']:+.1f}% (z {row['K_w_z_log']:+.2f}), "
+                f"lambda {row['lambda_error_pct']:+.2f}% (z {row['lambda_z_log']:+.2f}), "
+                f"se {100 * se['K_w']:.0f}% / {100 * se['lambda']:.1f}%, "
+                f"K_w 68% {row['profile_intervals']['K_w']['68']}, "
+                f"{row['iterations']} steps, {time.perf_counter() - t0:.0f} s"
+            )
+            out["recover"] = rows
+            save(out)
+    return rows
+
+
+def section_refits(base, n) -> dict:
+    _, problem, r = one_fit(base, "perturbed", 0, "prior")
+    res = {
+        "with_start_resampled": fit.resampled_refits(problem, r, n, seed=1, resample_starts=True),
+        "noise_only": fit.resampled_refits(problem, r, max(n // 2, 2), seed=2, resample_starts=False),
+    }
+    return res
+
+
+def section_profile(base) -> dict:
+    _, problem, r = one_fit(base, "perturbed", 0, "prior")
+    return fit.profile(problem, r, "K_w")
+
+
+def timeit(f, *args, repeat=5):
+    jax.block_until_ready(f(*args))  # compile and warm up
+    ts = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def section_cost(base) -> dict:
+    s = synth.synthesize(base, current_noise=CURRENT_NOISE, arrival_noise=ARRIVAL_NOISE, n_probes=N_PROBES)
+    out = {}
+    for starts, p in (("known", 2), ("prior", 4)):
+        problem = fit.make_problem(base, measurements(s), ("K_w", "lambda"), starts=starts)
+        theta = jnp.zeros(p)
+        t_fwd = timeit(fit.loss_jit, theta, problem)
+        t_rev = timeit(fit.value_and_grad, theta, problem)
+        t_jac = timeit(fit.jacobian, theta, problem)
+        out[f"{p}_params"] = {
+            "forward_solve_s": t_fwd,
+            "value_and_grad_reverse_s": t_rev,
+            "jacobian_forward_s": t_jac,
+            "ratio_reverse_gradient": t_rev / t_fwd,
+            "ratio_forward_jacobian": t_jac / t_fwd,
+        }
+        log(
+            f"cost {p} params: forward {t_fwd:.3f} s, grad/forward {t_rev / t_fwd:.2f}, jac/forward {t_jac / t_fwd:.2f}"
+        )
+    return out
+
+
+def section_raw(base) -> dict:
+    truth = base.with_overrides(TRUTHS["perturbed"])
+    s = synth.synthesize(truth, n_probes=N_PROBES, seed=5, raw=True)
+    current = integrate_rogowski(s.rogowski)
+    arrivals = pick_arrivals(s.bdot)
+    m = current.t >= 0
+    err = current.current[m] - np.interp(current.t[m], s.current.t, s.clean_current)
+    pick = (arrivals.times - s.clean_arrivals) * 1e6
+    rows = {}
+    for label, data in (
+        ("processed", measurements(s)),
+        ("raw", measurements(s, current=current, arrivals=arrivals)),
+    ):
+        problem = fit.make_problem(base, data, ("K_w", "lambda"), starts="prior")
+        r = fit.fit(problem, progress=False, scan=fit.DEFAULT_SCAN)
+        rows[label] = r.to_dict()
+    return {
+        "integrated_current_error_rms_A": float(np.sqrt(np.mean(err**2))),
+        "integrated_current_error_max_A": float(np.max(np.abs(err))),
+        "picked_minus_true_arrival_us (incl. 0.5 us channel jitter)": pick.tolist(),
+        "fits": rows,
+        "truth": {"K_w": 0.075, "lambda": 0.008},
+    }
+
+
+def save(out):
+    path = Path(out["_path"])
+    write_csv_atomic(path, json.dumps({k: v for k, v in out.items() if k != "_path"}, indent=1) + "\n")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sections", default="sens,recover,refits,profile,cost,raw")
+    ap.add_argument("--seeds", type=int, default=4)
+    ap.add_argument("--refits", type=int, default=16)
+    ap.add_argument("--out", default="out/fit_study")
+    args = ap.parse_args(argv)
+    enable_compilation_cache()
+    path = Path(args.out) / "fit_study.json"
+    out = json.loads(path.read_text()) if path.exists() else {}
+    out["_path"] = str(path)
+    base = load_scenario(example=4)
+    for name in args.sections.split(","):
+        t0 = time.perf_counter()
+        log(f"section {name} ...")
+        if name == "sens":
+            out["sens"] = section_sens(base)
+        elif name == "recover":
+            section_recover(base, args.seeds, out)
+        elif name == "refits":
+            out["refits"] = section_refits(base, args.refits)
+        elif name == "profile":
+            out["profile"] = section_profile(base)
+        elif name == "cost":
+            out["cost"] = section_cost(base)
+        elif name == "raw":
+            out["raw"] = section_raw(base)
+        else:
+            raise SystemExit(f"unknown section {name!r}")
+        out.setdefault("wall_s", {})[name] = time.perf_counter() - t0
+        save(out)
+        log(f"section {name} done in {time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,168 @@
+"""`jaxrail fit`: fit parameters (K_w, lambda by default) to a current record
+and B-dot arrival times, with Laplace standard errors."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+from jaxrail.commands._common import add_scenario_args, positive_float, scenario_from_args
+
+HELP = """Fit model parameters to diagnostics by Levenberg-Marquardt through the
+simulation (see docs/fitting.md).
+
+--current: time_s,current_A (or a raw time_s,dIdt_A_per_s Rogowski trace,
+integrated with a pre-trigger baseline); --bdot: position_m,arrival_time_s
+(or raw B-dot traces time_s,<position in m>,..., picked at each pulse's peak).
+Times count from the first trigger. The loss weighs current residuals by
+--current-noise and arrival-time residuals by --arrival-noise.
+
+By default the lateral start (x0, theta0), which no diagnostic measures, is
+fitted too as a nuisance with a Gaussian prior centred on the scenario's start
+(sigma --start-sigma); --starts known holds it at the scenario's values, which
+understates the uncertainty of K_w when the start is not known. The loss is
+nearly flat along a K_w-lambda valley: the fit first scans K_w (--scan) and
+reports the profile-likelihood intervals of K_w beside the Laplace errors.
+
+--json prints one object: estimates, std_errors (SI, Laplace), std_errors_relative,
+correlation, loss (half chi^2 with the prior), chi2, n_data, reduced_chi2,
+profile_intervals (K_w's 68% and 95% profile-likelihood intervals; null where
+the profile stays below the level within the scan), scan, iterations,
+converged, result, wall_time [s], and what the options add (profile, refits)."""
+
+
+def _names(text: str) -> list[str]:
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError("expected parameter names separated by commas, e.g. K_w,lambda")
+    return names
+
+
+def _sigma_pair(text: str) -> tuple[float, float]:
+    try:
+        x, t = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X0_MM,THETA0_DEG, e.g. 0.1,0.1, got {text!r}") from None
+    if not (x > 0 and t > 0 and math.isfinite(x) and math.isfinite(t)):
+        raise argparse.ArgumentTypeError(f"both sigmas must be positive, got {text!r}")
+    return x, t
+
+
+def _count(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
+    return v
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "fit",
+        help="fit K_w, lambda (or any parameters) to current and B-dot data",
+        description=HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_scenario_args(p, tolerances=False)
+    p.add_argument("--current", required=True, metavar="FILE", help="current CSV (time_s,current_A) or raw Rogowski")
+    p.add_argument("--bdot", required=True, metavar="FILE", help="arrivals CSV or raw B-dot traces")
+    p.add_argument("--params", type=_names, default=["K_w", "lambda"], metavar="A,B", help="fitted (K_w,lambda)")
+    p.add_argument("--starts", choices=("prior", "known"), default="prior", help="lateral start: prior (default)/known")
+    p.add_argument(
+        "--start-sigma", type=_sigma_pair, default=(0.1, 0.1), metavar="X0_MM,THETA0_DEG", help="prior (0.1,0.1)"
+    )
+    p.add_argument("--current-noise", type=positive_float, default=2e3, metavar="A", help="current sigma [A] (2000)")
+    p.add_argument("--arrival-noise", type=positive_float, default=0.5e-6, metavar="S", help="arrival sigma [s] (5e-7)")
+    p.add_argument("--drift", choices=("offset", "linear", "none"), default="offset", help="raw Rogowski baseline")
+    p.add_argument("--max-steps", type=_count, default=60, metavar="N", help="Levenberg-Marquardt steps (60)")
+    p.add_argument(
+        "--scan",
+        type=_count,
+        default=7,
+        metavar="N",
+        help="first fit the others at N values of K_w, x1/7.4 to x7.4 (7; 0: one fit from the scenario's values)",
+    )
+    p.add_argument("--rtol", type=positive_float, default=1e-7, metavar="R", help="solver rtol of the fit (1e-7)")
+    p.add_argument("--atol", type=positive_float, default=1e-9, metavar="A", help="solver atol of the fit (1e-9)")
+    p.add_argument("--profile", type=_count, default=0, metavar="N", help="loss profile along K_w at N values")
+    p.add_argument("--refits", type=_count, default=0, metavar="N", help="check the errors by N resampled refits")
+    p.add_argument("--plot", metavar="FIT.png", help="draw data, fit and residuals")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout")
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    import jax.numpy as jnp
+
+    from jaxrail.cli import print_json
+    from jaxrail.diagnostics import load_arrivals, load_current
+    from jaxrail.params import DEG
+
+    scenario = scenario_from_args(args)
+    current = load_current(args.current, drift=args.drift)
+    arrivals = load_arrivals(args.bdot)
+
+    from jaxrail import fit
+
+    data = fit.Measurements(
+        t_current=jnp.asarray(current.t),
+        current=jnp.asarray(current.current),
+        positions=jnp.asarray(arrivals.positions),
+        arrivals=jnp.asarray(arrivals.times),
+        sigma_current=jnp.asarray(args.current_noise),
+        sigma_arrival=jnp.asarray(args.arrival_noise),
+    )
+    problem = fit.make_problem(
+        scenario,
+        data,
+        args.params,
+        starts=args.starts,
+        start_sigma=(args.start_sigma[0] * 1e-3, args.start_sigma[1] * DEG),
+        rtol=args.rtol,
+        atol=args.atol,
+    )
+    import numpy as np
+
+    scan = tuple(np.linspace(-2.0, 2.0, args.scan)) if args.scan >= 2 else None
+    result = fit.fit(problem, max_steps=args.max_steps, scan=scan)
+    out = result.to_dict()
+    out.update(
+        starts=args.starts,
+        fitted=list(result.names),
+        n_current=int(problem.data.current.shape[0]),
+        n_probes=int(problem.data.arrivals.shape[0]),
+    )
+    if args.profile:
+        if "K_w" not in result.names:
+            from jaxrail.cli import InputError
+
+            raise InputError("--profile runs along K_w, which is not among --params")
+        out["profile"] = fit.profile(problem, result, "K_w", _profile_values(result, args.profile))
+    if args.refits:
+        out["refits"] = fit.resampled_refits(problem, result, args.refits, scan=scan)
+    if args.plot:
+        fit.plot_fit(problem, result, args.plot, title=scenario.name)
+    if not result.converged:
+        print(f"jaxrail fit: warning: not converged ({result.result})", file=sys.stderr)
+    if args.json:
+        print_json(out)
+    else:
+        print(fit.standard_error_summary(result))
+        print(
+            f"loss {result.loss:.6g}  reduced chi2 {out['reduced_chi2']:.4g}  iterations {result.iterations}  "
+            f"converged {result.converged}  wall {result.wall_time:.1f} s"
+        )
+        if args.plot:
+            print(f"figure written to {args.plot}", file=sys.stderr)
+    return 0
+
+
+def _profile_values(result, n: int):
+    import numpy as np
+
+    j = result.names.index("K_w")
+    se = float(np.sqrt(result.covariance[j, j]))
+    return result.estimates["K_w"] * np.exp(np.linspace(-2.5, 2.5, max(n, 2)) * se)

@@ -1,0 +1,259 @@
+"""Fitting K_w and lambda to diagnostics (jaxrail.fit, `jaxrail synth`, `jaxrail fit`).
+
+Fast tests use a 0.5 m barrel of No.04 (wear on, start x0 = 0.1 mm,
+theta0 = 0.1 deg) so that every solve is short; the full-length recovery the
+issue asks for, the refit check of the standard errors and the loss profile
+are behind @pytest.mark.slow (numbers in docs/fitting.md).
+"""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxrail import cli, fit, synth
+from jaxrail.config import load_scenario
+from jaxrail.diagnostics import load_arrivals, load_current
+from jaxrail.simulate import simulate
+
+SHORT = ["launcher.L_b=0.5"]
+TRUTH = ["wear.K_w=0.075", "friction.lambda=0.008"]  # K_w x1.5, lambda x0.8 of M9
+
+
+def measurements(current, arrivals, sigma_i=2e3, sigma_t=0.5e-6):
+    return fit.Measurements(
+        jnp.asarray(current.t),
+        jnp.asarray(current.current),
+        jnp.asarray(arrivals.positions),
+        jnp.asarray(arrivals.times),
+        jnp.asarray(sigma_i),
+        jnp.asarray(sigma_t),
+    )
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """Synthetic No.04 data of the perturbed truth on the short barrel, written by the CLI."""
+    out = tmp_path_factory.mktemp("synth")
+    args = ["synth", "--example", "4", "--out", str(out), "--probes", "6", "--seed", "3"]
+    for s in SHORT + TRUTH:
+        args += ["--set", s]
+    assert cli.main(args) == 0
+    return out
+
+
+# --------------------------------------------------------------------------
+# Parameters by name
+# --------------------------------------------------------------------------
+
+
+def test_parameter_names():
+    cfg = load_scenario(example=4).config
+    r = fit.resolve_param("K_w", cfg)
+    assert (r.section, r.field, r.log) == ("wear", "K_w", True)
+    r = fit.resolve_param("lambda", cfg)
+    assert (r.section, r.key, r.field) == ("friction", "lambda", "lam")
+    assert fit.resolve_param("friction.lambda", cfg) == r
+    x0 = fit.resolve_param("x0", cfg)
+    assert (x0.section, x0.log) == ("start", False)
+    assert fit.resolve_param("circuit.U0", cfg).log  # shared by all modules
+    for bad, message in [
+        ("K_x", "unknown parameter"),
+        ("wear.lambda", "unknown parameter"),
+        ("wear.enabled", "is a switch"),
+        ("t_trigger", "jump times"),
+    ]:
+        with pytest.raises(fit.FitError, match=message):
+            fit.resolve_param(bad, cfg)
+    with pytest.raises(fit.FitError, match="needs a positive start value"):
+        fit.resolve_param("K_w", load_scenario(example=4, overrides=["wear.K_w=0"]).config)
+    assert not fit.resolve_param("Delta_f", cfg).log  # any sign: fitted in linear space
+    with pytest.raises(fit.FitError, match="no effect with wear.enabled = false"):
+        fit.resolve_param("K_w", load_scenario(example=1).config)
+    assert issubclass(fit.FitError, cli.InputError)
+
+
+def test_values_round_trip_and_setting():
+    sc = load_scenario(example=4)
+    data = fit.Measurements(*(jnp.linspace(0, 1e-3, 20),) * 2, jnp.array([0.2, 0.4]), jnp.array([1e-3, 2e-3]), 1.0, 1.0)
+    problem = fit.make_problem(sc, data, ["K_w", "lambda", "circuit.U0"])
+    assert problem.names == ("K_w", "lambda", "U0", "x0", "theta0")
+    theta = jnp.array([0.3, -0.2, 0.01, 0.5, -1.0])
+    values = problem.values(theta)
+    np.testing.assert_allclose(problem.theta(values), theta, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(values[:3], [0.05 * np.exp(0.3), 0.01 * np.exp(-0.2), 11e3 * np.exp(0.01)])
+    np.testing.assert_allclose(values[3:], [1e-4 + 0.5e-4, np.radians(0.1) - np.radians(0.1)], atol=1e-18)
+    p, s = problem.model(theta)
+    assert float(p.wear.K_w) == pytest.approx(float(values[0]))
+    assert float(p.friction.lam) == pytest.approx(float(values[1]))
+    np.testing.assert_allclose(p.circuit.U0, float(values[2]))
+    assert float(s.x0) == pytest.approx(float(values[3]))
+    with pytest.raises(fit.FitError, match="beyond the muzzle"):
+        bad = fit.Measurements(data.t_current, data.current, jnp.array([0.2, 3.5]), data.arrivals, 1.0, 1.0)
+        fit.make_problem(sc, bad)
+
+
+# --------------------------------------------------------------------------
+# The measurement model
+# --------------------------------------------------------------------------
+
+
+def test_arrival_times_and_their_implicit_gradient():
+    """Arrivals against an independent inversion of a finely saved trajectory,
+    and dt*/dp = 1/v_y (the implicit-function gradient) against the speed there."""
+    sc = load_scenario(example=4, overrides=SHORT)
+    p, s = sc.params, sc.start
+    pos = jnp.array([0.05, 0.2, 0.35, 0.5])
+    tc = jnp.linspace(0.0, 1e-3, 11)
+
+    def arrivals(positions):
+        return fit.predict(p, s, tc, positions, rtol=1e-10, atol=1e-12).arrivals
+
+    t_star = np.asarray(jax.jit(arrivals)(pos))
+    dt_dp = np.diag(np.asarray(jax.jit(jax.jacrev(arrivals))(pos)))
+    ref = simulate(p, s, rtol=1e-10, atol=1e-12, n_save=40001)
+    t, y, v = (np.asarray(a) for a in (ref.ts, ref.states.y, ref.states.v_y))
+    moving = np.flatnonzero(y > 0)[0] - 1  # y(t) is invertible once the armature moves
+    t_ref = np.interp(np.asarray(pos), y[moving:], t[moving:])
+    dt_grid = t[1] - t[0]
+    assert np.max(np.abs(t_star - t_ref)) < 2e-3 * dt_grid  # linear interpolation of a fine grid
+    np.testing.assert_allclose(dt_dp, 1.0 / np.interp(t_star, t, v), rtol=1e-6)
+    # a probe at the muzzle: the muzzle event's time, to its root finding (~1 ps)
+    assert t_star[-1] == pytest.approx(float(ref.summary.exit_time), rel=1e-8)
+
+
+def test_loss_gradient_matches_finite_differences():
+    """d(loss)/d(log K_w, log lambda), reverse (RecursiveCheckpointAdjoint) and
+    forward (ForwardMode Jacobian, J^T r) against central differences in log
+    space, at tight solver tolerances. (The start x0, theta0 is excluded: its
+    gradient misses the sensitivity reset when the armature sticks again after
+    its first motion, about 0.3% here; docs/fitting.md.)"""
+    sc = load_scenario(example=4, overrides=SHORT + ["solver.max_steps=100000"])
+    s = synth.synthesize(sc, current_noise=0.0, arrival_noise=0.0, n_probes=4, dt=5e-6)
+    problem = fit.make_problem(sc, measurements(s.current, s.arrivals), starts="known", rtol=1e-11, atol=1e-13)
+    theta = jnp.array([0.3, -0.2])
+    _, g_rev = fit.value_and_grad(theta, problem)
+    g_fwd = fit.jacobian(theta, problem).T @ fit.residuals(theta, problem)
+    h = 2e-3
+    steps = [(fit.loss_jit(theta + h * e, problem), fit.loss_jit(theta - h * e, problem)) for e in np.eye(2)]
+    fd = np.array([(up - down) / (2 * h) for up, down in steps])
+    for g in (np.asarray(g_rev), np.asarray(g_fwd)):
+        rel = np.abs(g - fd) / np.abs(fd)
+        assert rel[0] < 5e-4, rel  # K_w: contacts open and close, first-order derivative errors at the kinks
+        assert rel[1] < 1e-4, rel  # lambda
+
+
+# --------------------------------------------------------------------------
+# Fits
+# --------------------------------------------------------------------------
+
+
+def test_noise_free_data_give_back_the_truth(files):
+    """The same launch without noise (same sample times as the noisy files, so
+    the compiled fit is shared): the default fit (start as nuisance) recovers
+    K_w and lambda to a small fraction of their standard errors."""
+    truth = load_scenario(example=4, overrides=SHORT + TRUTH)
+    s = synth.synthesize(truth, current_noise=0.0, arrival_noise=0.0, n_probes=6, seed=3)
+    noisy = load_current(files / "current.csv")
+    np.testing.assert_allclose(s.current.t, noisy.t, rtol=1e-11)  # same shapes: one compiled fit
+    problem = fit.make_problem(load_scenario(example=4, overrides=SHORT), measurements(s.current, s.arrivals))
+    r = fit.fit(problem, progress=False, scan=None)  # one Levenberg-Marquardt fit from the scenario's values
+    assert r.converged
+    assert r.chi2 < 1e-3 * r.n_data
+    for n, t in (("K_w", 0.075), ("lambda", 0.008)):
+        assert abs(np.log(r.estimates[n] / t)) < 0.02 * r.std_errors_log[n], (n, r.estimates[n])
+    assert r.estimates["x0"] == pytest.approx(1e-4, abs=0.02 * r.std_errors["x0"])
+
+
+def test_cli_fit_recovers_truth_within_its_uncertainty(files, tmp_path, capsys):
+    args = ["fit", "--example", "4", "--current", str(files / "current.csv"), "--bdot", str(files / "bdot.csv")]
+    args += ["--set", SHORT[0], "--json", "--plot", str(tmp_path / "fit.png"), "--scan", "3"]
+    assert cli.main(args) == 0
+    out, err = capsys.readouterr()
+    result = json.loads(out)  # exactly one JSON object on stdout
+    for key in ("estimates", "std_errors", "correlation", "loss", "iterations", "converged", "wall_time"):
+        assert key in result
+    assert set(result["estimates"]) == {"K_w", "lambda", "x0", "theta0"}
+    assert result["converged"] is True and result["iterations"] > 0 and result["wall_time"] > 0
+    truth = json.loads((files / "truth.json").read_text())
+    for n in ("K_w", "lambda"):
+        z = np.log(result["estimates"][n] / truth[n]) / result["std_errors_relative"][n]
+        assert abs(z) < 3, (n, result["estimates"][n], truth[n], z)
+        assert result["std_errors"][n] > 0
+    c = result["correlation"]
+    assert c["K_w"]["K_w"] == pytest.approx(1.0) and c["K_w"]["lambda"] == pytest.approx(c["lambda"]["K_w"])
+    assert abs(c["K_w"]["lambda"]) < 1
+    assert 0.85 < result["reduced_chi2"] < 1.15  # the stated noise is the noise in the files
+    # the scan's profile: K_w at the estimate is its minimum, the intervals nest and hold the truth
+    scan = result["scan"]
+    assert len(scan["values"]) == 4 and min(scan["delta_loss"]) == 0.0
+    iv = result["profile_intervals"]["K_w"]
+    for level in ("68", "95"):
+        lo, hi = iv[level]["low"], iv[level]["high"]
+        assert (lo is None or lo < result["estimates"]["K_w"]) and (hi is None or result["estimates"]["K_w"] < hi)
+    assert iv["95"]["low"] is None or (iv["68"]["low"] is not None and iv["95"]["low"] <= iv["68"]["low"])
+    assert iv["95"]["high"] is None or (iv["68"]["high"] is not None and iv["68"]["high"] <= iv["95"]["high"])
+    assert (tmp_path / "fit.png").stat().st_size > 10_000
+
+
+def test_profile_interval_of_a_parabola():
+    x = np.linspace(-3, 3, 13)
+    lo, hi = fit.profile_interval(x, 0.5 * x**2, 0.5)
+    assert lo == pytest.approx(-1.0, abs=0.05) and hi == pytest.approx(1.0, abs=0.05)
+    assert fit.profile_interval(x, np.where(x < 0, 0.0, 0.5 * x**2), 0.5) == (None, pytest.approx(1.0, abs=0.05))
+
+
+def test_known_starts_are_held():
+    sc = load_scenario(example=4, overrides=SHORT)
+    data = fit.Measurements(*(jnp.linspace(0, 1e-3, 20),) * 2, jnp.array([0.2, 0.4]), jnp.array([1e-3, 2e-3]), 1.0, 1.0)
+    problem = fit.make_problem(sc, data, starts="known")
+    assert problem.names == ("K_w", "lambda")
+    assert float(problem.start.x0) == pytest.approx(1e-4)
+    both = fit.make_problem(sc, data, ["K_w", "x0"])  # x0 named: fitted once, with its prior
+    assert both.names == ("K_w", "x0", "theta0")
+    np.testing.assert_array_equal(both.prior_weight, [0.0, 1.0, 1.0])
+
+
+# --------------------------------------------------------------------------
+# Slow: the issue's recovery at full length, refits, profile
+# --------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_recovery_full_barrel_perturbed_truth():
+    """No.04 starts, 2 kA current noise, 0.5 us arrival noise, 12 probes, truth
+    K_w x1.5, lambda x0.8: the truth lies within the stated uncertainty (K_w's
+    95% profile interval, lambda's 3 standard errors). The issue's 10% / 35%
+    are not what these data can promise (docs/fitting.md: the K_w-lambda
+    valley is flat to a loss rise of ~1 from K_w x0.2 to x1.3)."""
+    base = load_scenario(example=4)
+    truth = base.with_overrides({"wear": {"K_w": 0.075}, "friction": {"lambda": 0.008}})
+    s = synth.synthesize(truth, n_probes=12, seed=1)
+    r = fit.fit(fit.make_problem(base, measurements(s.current, s.arrivals)), progress=False)
+    assert r.converged
+    iv = r.scan["intervals"]["K_w"]["95"]
+    assert (iv["low"] is None or iv["low"] < 0.075) and (iv["high"] is None or 0.075 < iv["high"])
+    assert abs(np.log(r.estimates["lambda"] / 0.008)) < 3 * r.std_errors_log["lambda"]
+    assert abs(r.estimates["lambda"] / 0.008 - 1) < 0.25
+
+
+@pytest.mark.slow
+def test_laplace_errors_match_refits_and_profile(files):
+    base = load_scenario(example=4, overrides=SHORT)
+    problem = fit.make_problem(
+        base, measurements(load_current(files / "current.csv"), load_arrivals(files / "bdot.csv"))
+    )
+    r = fit.fit(problem, progress=False, scan=None)
+    check = fit.resampled_refits(problem, r, n=16, seed=7, resample_starts=True)
+    assert check["n"] >= 14
+    for n in ("lambda", "x0"):
+        assert 0.6 < check["ratio"][n] < 1.6, check  # 16 refits: the sample std is good to ~20%
+    prof = fit.profile(
+        problem, r, "K_w", r.estimates["K_w"] * np.exp(np.array([-1.0, 0.0, 1.0]) * r.std_errors_log["K_w"])
+    )
+    d = np.array(prof["delta_loss"])
+    assert abs(d[1]) < 1e-3 and np.all(d[[0, 2]] > 0.25) and np.all(d[[0, 2]] < 1.0)  # Laplace: 0.5 at 1 se
