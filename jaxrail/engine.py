@@ -40,6 +40,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, Int
 
 from jaxrail import gouging
@@ -49,6 +50,8 @@ from jaxrail.simulate import ResultCode, Summary, lean_side, max_step, muzzle_ev
 from jaxrail.state import index, initial_state
 
 DEFAULT_LANES = 128  # launches advanced together; see docs/performance.md
+GROUP = 4  # lanes that may exit or be refilled in one iteration (more wait one step)
+LANE_ALIGN = 8  # lanes come in whole blocks of this many
 DIFFEQSOLVE_DT0 = 0.01  # [s] the first step diffeqsolve tries with dt0=None and a PIDController
 
 
@@ -83,10 +86,26 @@ def _wide_vector_field(t, z, params):
     return jax.vmap(vector_field)(t[:, 0], z, params)
 
 
+def _rms_norm(x):
+    """Root mean square of the flat vector x, summed left to right in a fixed
+    order. The controller's default (optimistix.rms_norm) is a reduction whose
+    summation order XLA may choose differently for different lane counts,
+    which would make a launch's steps depend, in the last bit, on how many
+    launches run beside it."""
+    x = jnp.ravel(x)
+    total = x[0] * x[0]
+    for j in range(1, x.shape[0]):
+        total = total + x[j] * x[j]
+    return jnp.sqrt(total / x.shape[0])
+
+
 def _controller(rtol, atol, params: Params):
-    """The step-size controller of `simulate.solve_launch`: PID, the trigger
-    times as jump times (M2), the step bounded across a hump (M8)."""
-    return diffrax.PIDController(rtol=rtol, atol=atol, jump_ts=params.circuit.t_trigger, dtmax=max_step(params))
+    """The step-size controller of `simulate.solve_launch` (PID, the trigger
+    times as jump times (M2), the step bounded across a hump (M8)), with an
+    error norm of fixed summation order."""
+    return diffrax.PIDController(
+        rtol=rtol, atol=atol, jump_ts=params.circuit.t_trigger, dtmax=max_step(params), norm=_rms_norm
+    )
 
 
 def _start_lane(slot, params: Params, start: Start, *, solver, rtol, atol, t_max, thresholds):
@@ -267,6 +286,31 @@ def _summarise(lane: dict, code, t1, z1) -> tuple[Summary, gouging.Onset]:
     return summary, gouging.onset(lane["monitor"])
 
 
+class _Packing:
+    """Rows of one float64 array for a batched pytree (ravel_pytree per row):
+    the lane state and the outputs travel through the loop as one (rows, F)
+    array each, so that refilling lanes or writing results is one gather or
+    scatter instead of one per leaf. Every leaf (float64, int32, bool) is
+    exactly representable, so packing changes no bit."""
+
+    def __init__(self, example):
+        flat, self._unravel = ravel_pytree(example)
+        self.width = flat.shape[0]
+
+    def pack(self, batched):
+        return jax.vmap(lambda tree: ravel_pytree(tree)[0])(batched)
+
+    def unpack(self, rows):
+        return jax.vmap(self._unravel)(rows)
+
+
+def _first(mask, k: int):
+    """Indices of the first k True entries of mask (padded with 0) and which
+    of them are real."""
+    at = jnp.nonzero(mask, size=k, fill_value=0)[0]
+    return at, jnp.arange(k) < jnp.sum(mask)
+
+
 def _where_lanes(mask, a, b):
     """Per-lane select between two batched pytrees."""
     return jax.tree_util.tree_map(lambda x, y: jnp.where(jnp.reshape(mask, (-1,) + (1,) * (x.ndim - 1)), x, y), a, b)
@@ -286,7 +330,9 @@ def _solve(
 ) -> BatchResult:
     """The engine's loop over a batch (traced inside `run_batch`)."""
     n = jax.tree_util.tree_leaves(starts)[0].shape[0]
-    n_lanes = max(1, min(int(lanes), n))
+    # a whole number of SIMD blocks: XLA's loops run a remainder of lanes
+    # through scalar code, whose last bits may differ from the vector code's
+    n_lanes = -(-max(1, min(int(lanes), n)) // LANE_ALIGN) * LANE_ALIGN
     t_max = jnp.asarray(t_max, dtype=jnp.float64)
     t1_clip_floor = t_max
     for _ in range(100):  # diffeqsolve's t1 - 100 ulp
@@ -296,9 +342,18 @@ def _solve(
     opts = dict(solver=solver, rtol=rtol, atol=atol, t_max=t_max, thresholds=thresholds)
 
     take = lambda tree, i: jax.tree_util.tree_map(lambda x: x[i], tree)  # noqa: E731
+    inputs = _Packing(take((params, starts), 0))
+    batch_rows = inputs.pack((params, starts))  # (n, P): one gather per refill
     start_lanes = jax.vmap(lambda s, p, st: _start_lane(s, p, st, **opts))
-    first = jnp.arange(n_lanes, dtype=jnp.int32)
-    lanes0 = start_lanes(first, take(params, first), take(starts, first))
+
+    def start_rows(slot, rows):
+        return start_lanes(slot, *inputs.unpack(rows))
+
+    # every launch starts through the same GROUP-wide refill below, so none
+    # depends on whether it was among the first; the lanes begin idle
+    # (slot n) on copies of launch 0's start
+    lanes0 = start_rows(jnp.full(n_lanes, n, jnp.int32), jnp.broadcast_to(batch_rows[0], (n_lanes, inputs.width)))
+    state = _Packing(take(lanes0, 0))
 
     fsal_solver = (
         jax.eval_shape(
@@ -311,9 +366,9 @@ def _solve(
     summary_struct, onset_struct = jax.eval_shape(
         lambda: _summarise(take(lanes0, 0), jnp.int32(0), jnp.float64(0), lanes0["z"][0])
     )
-    out0 = jax.tree_util.tree_map(
-        lambda s: jnp.zeros((n, *s.shape), s.dtype), (summary_struct, onset_struct, jnp.int32(0), jnp.int32(0))
-    )
+    result_struct = (summary_struct, onset_struct, jnp.int32(0), jnp.int32(0))
+    results = _Packing(jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), result_struct))
+    out0 = jnp.zeros((n, results.width))
     adapt = jax.vmap(lambda *a: _adapt(*a, rtol=rtol, atol=atol, t_max=t_max, t1_clip_floor=t1_clip_floor, order=order))
     exit_point = jax.vmap(lambda *a: _exit_point(solver, *a), in_axes=(0, 0, 0, 0, 0, 0, 1))
     track = jax.vmap(_track)
@@ -321,7 +376,8 @@ def _solve(
     summarise = jax.vmap(_summarise)
 
     def body(carry):
-        lane, out, next_slot = carry
+        rows, out, next_slot = carry
+        lane = state.unpack(rows)
         params_ = lane["params"]
         z1, y_error, dense, solver_state, solver_result = solver.step(
             wide_term,
@@ -336,33 +392,53 @@ def _solve(
             lane["tprev"], lane["tnext"], lane["z"], z1, y_error, params_, lane["controller_state"]
         )
         ok = ok & (solver_result == diffrax.RESULTS.successful)
+        crossed = crossed & (lane["slot"] < n)  # idle lanes neither exit nor take an exit slot
         # the rate at the step's end: the solver's FSAL stage (Tsit5, Dopri5) or one more evaluation
         fsal = solver_state[1] if fsal_solver else _wide_vector_field(lane["tnext"][:, None], z1, params_)
 
-        # the accepted point: the step's end, or the muzzle inside the step
-        def with_exit():
-            ext = exit_point(params_, crossed, lane["tprev"], lane["tnext"], dense["y0"], dense["y1"], dense["k"])
-            return _where_lanes(crossed, ext, (lane["tnext"], z1, fsal, jnp.ones_like(crossed)))
-
-        t_pt, z_pt, dz_pt, found = jax.lax.cond(
-            jnp.any(crossed), with_exit, lambda: (lane["tnext"], z1, fsal, jnp.ones_like(crossed))
+        # The muzzle inside the step of the (at most GROUP) lanes that crossed,
+        # gathered so that the root find runs on a few lanes only; a lane
+        # beyond GROUP in the same iteration discards its step and redoes it,
+        # bit for bit, in the next iteration.
+        at, valid = _first(crossed, GROUP)
+        g = lambda x: x[at]  # noqa: E731
+        exit_args = (take(params_, at), valid, g(lane["tprev"]), g(lane["tnext"]), g(dense["y0"]), g(dense["y1"]))
+        # the barriers keep XLA from fusing the gathers into the root find, so
+        # that it compiles to the same code whatever the lane count
+        exit_args = jax.lax.optimization_barrier((*exit_args, dense["k"][:, at]))
+        ext = jax.lax.cond(
+            jnp.any(valid),
+            lambda: exit_point(*exit_args),
+            lambda: (g(lane["tnext"]), g(z1), g(fsal), valid),
         )
+        ext = jax.lax.optimization_barrier(ext)
+        put_at = jnp.where(valid, at, n_lanes)
+        handled = jnp.zeros_like(crossed).at[put_at].set(True, mode="drop")
+        redo = crossed & ~handled
+        crossed = crossed & handled
+        keep = keep & ~redo
+        t_pt, z_pt, dz_pt = (
+            base.at[put_at].set(e, mode="drop") for base, e in zip((lane["tnext"], z1, fsal), ext[:3], strict=True)
+        )
+        found = jnp.ones_like(crossed).at[put_at].set(ext[3], mode="drop")
+
         h = lane["tnext"] - lane["tprev"]
         m0_z = dense["k"][0] / h[:, None]  # rate at the step's start (after a jump: the new one)
         peak_current, max_abs_x, max_abs_theta = track(lane, keep, t_pt, z_pt, dz_pt, m0_z)
         monitor = monitor_update(lane["monitor"], t_pt, z_pt, dz_pt, params_)
         keep_ = lambda new, old: _where_lanes(keep, new, old)  # noqa: E731
+        same = lambda new, old: _where_lanes(redo, old, new)  # noqa: E731
         new = dict(
             lane,
-            tprev=tprev,
-            tnext=tnext,
+            tprev=same(tprev, lane["tprev"]),
+            tnext=same(tnext, lane["tnext"]),
             z=keep_(z1, lane["z"]),
             first_step=keep_(jnp.zeros_like(keep), lane["first_step"]),
             fsal=keep_(fsal, lane["fsal"]),
-            controller_state=controller_state,
+            controller_state=same(controller_state, lane["controller_state"]),
             made_jump=keep_(made_jump, lane["made_jump"]),
             num_accepted=lane["num_accepted"] + keep.astype(jnp.int32),
-            num_rejected=lane["num_rejected"] + (~keep).astype(jnp.int32),
+            num_rejected=lane["num_rejected"] + (~keep & ~redo).astype(jnp.int32),
             peak_current=peak_current,
             max_abs_x=max_abs_x,
             max_abs_theta=max_abs_theta,
@@ -371,44 +447,44 @@ def _solve(
 
         # outcome of each lane
         finite = jnp.all(jnp.isfinite(new["z"]), axis=1) & (jnp.all(jnp.isfinite(dz_pt), axis=1) | ~keep)
-        failed = ~ok | ~finite | ~lane["sound"] | (crossed & ~found)
+        failed = (~ok | ~finite | ~lane["sound"] | (crossed & ~found)) & ~redo
         num_steps = new["num_accepted"] + new["num_rejected"]
         code = jnp.where(
             failed,
             ResultCode.FAILED,
             jnp.where(crossed, ResultCode.MUZZLE, jnp.where(tprev >= t_max, ResultCode.NO_EXIT, ResultCode.MAX_STEPS)),
         ).astype(jnp.int32)
-        done = (failed | crossed | (tprev >= t_max) | (num_steps >= max_steps)) & (lane["slot"] < n)
+        ended = (tprev >= t_max) | (num_steps >= max_steps)
+        done = (failed | crossed | (ended & ~redo)) & (lane["slot"] < n)
         t_end = jnp.where(crossed, t_pt, tprev)
         z_end = _where_lanes(crossed, z_pt, new["z"])
 
         # finished launches write their slot (idle and running lanes write nowhere)
         summary, onset = summarise(new, code, t_end, z_end)
         where = jnp.where(done, lane["slot"], n)
-        put = lambda buf, val: buf.at[where].set(val, mode="drop")  # noqa: E731
-        out = jax.tree_util.tree_map(put, out, (summary, onset, new["num_accepted"], new["num_rejected"]))
+        out = out.at[where].set(results.pack((summary, onset, new["num_accepted"], new["num_rejected"])), mode="drop")
 
-        # refill finished lanes with the next launches of the batch
-        def refill(args):
-            new, next_slot = args
-            rank = jnp.cumsum(done.astype(jnp.int32)) - 1
-            slot = jnp.where(done, next_slot + rank, new["slot"])
-            slot = jnp.minimum(slot, n).astype(jnp.int32)
-            fill = done & (slot < n)
-            safe = jnp.where(fill, slot, 0)
-            fresh = start_lanes(slot, take(params, safe), take(starts, safe))
-            new = _where_lanes(fill, fresh, new)
-            new = dict(new, slot=slot)
-            return new, (next_slot + jnp.sum(done)).astype(jnp.int32)
+        # refill up to GROUP idle lanes with the next launches of the batch
+        slot = jnp.where(done, n, lane["slot"])
+        at, idle = _first(slot >= n, GROUP)
+        fill = idle & (next_slot + jnp.cumsum(idle) - 1 < n)
+        new_slot = jnp.where(fill, next_slot + jnp.cumsum(idle) - 1, n).astype(jnp.int32)
+        safe = jnp.where(fill, new_slot, 0)
+        rows = state.pack(dict(new, slot=slot))
+        fresh = jax.lax.cond(
+            jnp.any(fill),
+            lambda: state.pack(start_rows(new_slot, batch_rows[safe])),
+            lambda: rows[at],
+        )
+        rows = rows.at[jnp.where(fill, at, n_lanes)].set(fresh, mode="drop")
+        return rows, out, (next_slot + jnp.sum(fill)).astype(jnp.int32)
 
-        new, next_slot = jax.lax.cond(jnp.any(done), refill, lambda a: a, (new, next_slot))
-        return new, out, next_slot
-
+    # the loop goes on while a lane runs or a launch waits
     def cond(carry):
-        return jnp.any(carry[0]["slot"] < n)
+        return jnp.any(state.unpack(carry[0])["slot"] < n) | (carry[2] < n)
 
-    _, out, _ = jax.lax.while_loop(cond, body, (lanes0, out0, jnp.int32(n_lanes)))
-    summary, onset, num_accepted, num_rejected = out
+    _, out, _ = jax.lax.while_loop(cond, body, (state.pack(lanes0), out0, jnp.int32(0)))
+    summary, onset, num_accepted, num_rejected = results.unpack(out)
     return BatchResult(summary=summary, gouging=onset, num_accepted=num_accepted, num_rejected=num_rejected)
 
 

@@ -1,13 +1,18 @@
-"""The ensemble engine (jaxrail.engine) against simulate (MODEL.md M1-M9, M11).
+"""The ensemble engine (jaxrail.engine) against diffrax and simulate (MODEL.md
+M1-M9, M11).
 
-The engine runs diffrax's own solver step and step-size controller, so every
-launch must take exactly `simulate`'s steps: the step counts must be equal
-and the final state and exit time (the M6 muzzle root) equal to round-off. Its running
-maxima are at solver resolution and are compared with a fine grid of
-simulate's dense solution. No per-launch number may depend on the lane
-count, the chunking of a study or the number of devices, and a failing
-launch is flagged without touching the others. Speed is measured in
-benchmarks/, never here.
+The engine is diffrax's Tsit5 step and PID controller run lane by lane, so
+each launch must take exactly the steps of `diffrax.diffeqsolve` with the
+engine's controller (simulate's, with an error norm of fixed summation
+order): equal step counts, the final state and exit time (the M6 muzzle
+root) equal up to the round-off of vectorising over lanes. Against simulate
+itself (whose norm sums in XLA's order) the trajectories part at round-off
+and must agree within solver error: the engine's error against a 100x
+tighter solve is at most a few times simulate's. The running maxima are at
+solver resolution (compared with a fine grid of the dense solution). No
+per-launch number may depend on the lane count, the chunking of a study or
+the number of devices, and a failing launch is flagged without touching the
+others. Speed is measured in benchmarks/, never here.
 """
 
 import json
@@ -16,6 +21,7 @@ import subprocess
 import sys
 import textwrap
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -24,17 +30,18 @@ import pytest
 
 import jaxrail
 from jaxrail import engine
+from jaxrail.dynamics import vector_field
 from jaxrail.params import DEG, Start
-from jaxrail.simulate import ResultCode, simulate
+from jaxrail.simulate import ResultCode, muzzle_event, simulate
+from jaxrail.state import index, initial_state
 
-N = 6
+N = 20
 NAN_LAUNCH, UNCHARGED_LAUNCH = 4, 5
-EXACT = ("num_steps", "result", "lean_side")
-# The same steps give the same numbers. Both programs batch the launches the
-# same way, and they agree to the last bit today; the test allows round-off
-# (1e-12 of each quantity's own scale, a lateral position on that of max |x|,
-# far below solver error), since XLA is free to vectorise a sum differently.
-ROUNDOFF = {
+GOOD = (0, 1, 2, 3)
+RTOL, ATOL = 1e-6, 1e-9
+# final quantities and the scale each is compared on (a lateral position on
+# that of max |x|)
+FINALS = {
     "muzzle_velocity": "muzzle_velocity",
     "exit_time": "exit_time",
     "x_exit": "max_abs_x",
@@ -47,8 +54,8 @@ MAXIMA = ("peak_current", "max_abs_x", "max_abs_theta")
 
 
 def reference_batch():
-    """No.04 physics (M10), random starts of the paper's magnitudes; launch 4
-    has a NaN contact stiffness, launch 5 uncharged capacitors (it never
+    """No.04 physics (M10), N random starts of the paper's magnitudes; launch
+    4 has a NaN contact stiffness, launch 5 uncharged capacitors (it never
     moves, so it cannot reach the muzzle)."""
     params = engine.broadcast_batch(jaxrail.example(4).params, N)
     rng = np.random.default_rng(7)
@@ -82,76 +89,148 @@ def batch():
 
 @pytest.fixture(scope="module")
 def runs(batch):
+    """The batch on 8 lanes (refilled 12 times), on 24 (all at once) and cut
+    into two halves."""
     params, starts = batch
     out = {
-        "lanes2": engine.run_batch(params, starts, lanes=2),
-        "lanes6": engine.run_batch(params, starts, lanes=N),
+        "lanes8": engine.run_batch(params, starts, lanes=8, devices=1),
+        "lanes24": engine.run_batch(params, starts, lanes=24, devices=1),
     }
-    halves = [engine.run_batch(take(params, sl), take(starts, sl), lanes=2) for sl in (slice(0, 3), slice(3, N))]
+    half = N // 2
+    cuts = (slice(0, half), slice(half, N))
+    halves = [engine.run_batch(take(params, sl), take(starts, sl), lanes=8, devices=1) for sl in cuts]
     out["chunks"] = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), *halves)
     return out
 
 
 @pytest.fixture(scope="module")
 def references(batch):
-    """vmap(simulate) of the batch (the naive ensemble: every launch in
-    lockstep), summaries on a 20001-point grid."""
+    """Each launch alone: simulate at the engine's tolerances and 100x tighter
+    (summaries on a 20001-point grid of the dense solution), and
+    diffeqsolve with the engine's own controller."""
     params, starts = batch
-    summary = jax.vmap(lambda p, s: simulate(p, s, n_save=20001).summary)(params, starts)
-    return [take(summary, i) for i in range(N)]
+    sim = jax.jit(lambda p, s: simulate(p, s, rtol=RTOL, atol=ATOL, n_save=20001).summary)
+    tight = jax.jit(
+        lambda p, s: simulate(p, s, rtol=RTOL / 100, atol=ATOL / 100, max_steps=200000, n_save=20001).summary
+    )
+
+    @jax.jit
+    def same_controller(p, s):
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(vector_field),
+            diffrax.Tsit5(),
+            0.0,
+            10e-3,
+            None,
+            initial_state(p, s),
+            args=p,
+            stepsize_controller=engine._controller(RTOL, ATOL, p),
+            event=muzzle_event(p),
+            saveat=diffrax.SaveAt(t1=True, dense=True),
+            max_steps=16384,
+            throw=False,
+        )
+        t1 = sol.ts[-1]
+        k = p.circuit.n_modules
+        zs = jax.vmap(sol.evaluate)(jnp.linspace(0.0, t1, 20001))
+        maxima = {
+            "peak_current": jnp.max(jnp.sum(zs[:, k : 2 * k], axis=1)),
+            "max_abs_x": jnp.max(jnp.abs(zs[:, index(k, "x")])),
+            "max_abs_theta": jnp.max(jnp.abs(zs[:, index(k, "theta")])),
+        }
+        return t1, sol.ys[-1], sol.stats["num_steps"], maxima
+
+    out = {"sim": {}, "tight": {}, "diffrax": {}}
+    for i in (*GOOD, NAN_LAUNCH):
+        p, s = take(params, i), take(starts, i)
+        out["sim"][i] = sim(p, s)
+        if i in GOOD:
+            out["diffrax"][i] = same_controller(p, s)
+            out["tight"][i] = tight(p, s)
+    return out
 
 
-def test_every_launch_takes_simulates_steps(runs, references):
-    got = runs["lanes2"].summary
-    for i in range(N):
-        if i == NAN_LAUNCH:
-            continue
-        for name in EXACT:
-            np.testing.assert_array_equal(getattr(got, name)[i], getattr(references[i], name), err_msg=f"{name}[{i}]")
-        ref = references[i]
-        wear_scale = max(float(ref.wear_right), float(ref.wear_left))
-        for name, scale_of in ROUNDOFF.items():
-            scale = wear_scale if name.startswith("wear") else abs(float(getattr(ref, scale_of)))
-            diff = abs(float(getattr(got, name)[i]) - float(getattr(ref, name)))
-            assert diff <= 1e-12 * scale, (name, i, diff, scale)
+def scale_of(summary, name, i=None):
+    pick = (lambda a: a) if i is None else (lambda a: a[i])
+    if name.startswith("wear"):
+        return max(abs(float(pick(summary.wear_right))), abs(float(pick(summary.wear_left))))
+    return abs(float(pick(getattr(summary, FINALS[name]))))
+
+
+def test_every_launch_takes_diffeqsolves_steps(runs, references):
+    got = runs["lanes8"].summary
+    k = jaxrail.example(4).params.circuit.n_modules
+    for i in GOOD:
+        t1, z1, num_steps, _ = references["diffrax"][i]
+        assert int(got.num_steps[i]) == int(num_steps), i
+        assert int(got.result[i]) == ResultCode.MUZZLE
+        ref = {
+            "muzzle_velocity": z1[index(k, "v_y")],
+            "exit_time": t1,
+            "x_exit": z1[index(k, "x")],
+            "theta_exit": z1[index(k, "theta")],
+            "wear_right": z1[index(k, "W_1")],
+            "wear_left": z1[index(k, "W_2")],
+            "lean_mean": z1[index(k, "lean")] / (0.2 * 3.0),
+        }
+        for name, value in ref.items():
+            diff = abs(float(getattr(got, name)[i]) - float(value))
+            # round-off of the same steps, vectorised differently: far below
+            # the solver tolerance
+            assert diff <= 1e-2 * RTOL * scale_of(got, name, i), (name, i, diff)
+
+
+def test_matches_simulate_within_solver_error(runs, references):
+    got = runs["lanes8"].summary
+    for i in GOOD:
+        sim, tight = references["sim"][i], references["tight"][i]
+        assert int(got.lean_side[i]) == int(sim.lean_side) == int(tight.lean_side)
+        for name in FINALS:
+            ours = abs(float(getattr(got, name)[i]) - float(getattr(tight, name)))
+            theirs = abs(float(getattr(sim, name)) - float(getattr(tight, name)))
+            floor = 1e-2 * RTOL * scale_of(tight, name)
+            assert ours <= 10.0 * theirs + floor, (name, i, ours, theirs)
 
 
 def test_maxima_at_solver_resolution(runs, references):
     """Peak current, max |x|, max |theta|: the extremum over each accepted step
-    of the step's cubic Hermite interpolant agrees with simulate's dense
-    solution sampled 20001 times (about 0.2 us apart, steps are ~3 us)."""
-    got = runs["lanes2"].summary
-    for i in range(4):
+    of the step's cubic Hermite interpolant agrees with the same solve's dense
+    solution sampled 20001 times (about 0.2 us apart; steps are ~3 us)."""
+    got = runs["lanes8"].summary
+    for i in GOOD:
+        maxima = references["diffrax"][i][3]
         for name in MAXIMA:
-            ref = float(getattr(references[i], name))
+            ref = float(maxima[name])
             assert abs(float(getattr(got, name)[i]) - ref) <= 2e-5 * ref, (name, i)
 
 
 def test_lanes_and_chunks_change_no_result(runs):
-    base = as_numpy(runs["lanes2"])
-    for other in ("lanes6", "chunks"):
+    base = as_numpy(runs["lanes8"])
+    for other in ("lanes24", "chunks"):
         for key, value in as_numpy(runs[other]).items():
             np.testing.assert_array_equal(value, base[key], err_msg=f"{other}: {key}")
 
 
 def test_failing_launches_flagged_others_complete(runs, references):
-    res = runs["lanes2"].summary
+    res = runs["lanes8"].summary
     codes = np.asarray(res.result)
     assert codes[NAN_LAUNCH] == ResultCode.FAILED
-    assert int(references[NAN_LAUNCH].result) == ResultCode.FAILED
+    assert int(references["sim"][NAN_LAUNCH].result) == ResultCode.FAILED
     assert codes[UNCHARGED_LAUNCH] == ResultCode.NO_EXIT
     assert float(res.exit_time[UNCHARGED_LAUNCH]) == pytest.approx(10e-3, rel=1e-12)
-    assert np.all(codes[:4] == ResultCode.MUZZLE)
+    others = np.delete(codes, [NAN_LAUNCH, UNCHARGED_LAUNCH])
+    assert np.all(others == ResultCode.MUZZLE)
     # the NaN launch fails at once: its lane goes on to the next launch
     assert int(res.num_steps[NAN_LAUNCH]) <= 1
 
 
 def test_max_steps_flags_each_launch(batch):
     params, starts = batch
-    res = engine.run_batch(params, starts, lanes=2, max_steps=120).summary
+    res = engine.run_batch(params, starts, lanes=8, devices=1, max_steps=120).summary
     codes, steps = np.asarray(res.result), np.asarray(res.num_steps)
-    assert np.all(codes[:4] == ResultCode.MAX_STEPS)
-    assert np.all(steps[:4] == 120)
+    others = [i for i in range(N) if i not in (NAN_LAUNCH, UNCHARGED_LAUNCH)]
+    assert np.all(codes[others] == ResultCode.MAX_STEPS)
+    assert np.all(steps[others] == 120)
     assert codes[NAN_LAUNCH] == ResultCode.FAILED
     assert codes[UNCHARGED_LAUNCH] in (ResultCode.NO_EXIT, ResultCode.MAX_STEPS)
 
@@ -166,7 +245,7 @@ def test_two_devices_change_no_result(runs, tmp_path):
         from jaxrail import engine
         from tests.test_engine import reference_batch, as_numpy
         assert len(jax.local_devices()) == 2
-        res = engine.run_batch(*reference_batch(), lanes=2, devices=2)
+        res = engine.run_batch(*reference_batch(), lanes=8, devices=2)
         np.savez({str(out)!r}, **as_numpy(res))
         """
     )
@@ -175,7 +254,7 @@ def test_two_devices_change_no_result(runs, tmp_path):
     proc = subprocess.run([sys.executable, "-c", script], cwd=root, env=env, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-2000:]
     two = np.load(out)
-    for key, value in as_numpy(runs["lanes2"]).items():
+    for key, value in as_numpy(runs["lanes8"]).items():
         np.testing.assert_array_equal(two[key], value, err_msg=key)
 
 
@@ -204,6 +283,6 @@ def test_hermite_extrema_exact_for_cubics(coeffs):
 
 def test_result_is_json_ready(runs):
     """Per-launch summaries convert as simulate's do (the CLI's --json)."""
-    d = take(runs["lanes2"].summary, 0).to_dict()
+    d = take(runs["lanes8"].summary, 0).to_dict()
     json.dumps(d)
     assert d["result"] == "muzzle" and d["lean_side"] in ("right", "left", "none")
