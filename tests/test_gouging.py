@@ -1,6 +1,6 @@
 """Gouging onset (MODEL.md M11): the criterion on hand-made cases, the closing
 speed of the running monitor, and the monitor inside the ensemble engine
-against a dense reference built from simulate's dense solution.
+against a dense reference built from the dense solution of the same solve.
 """
 
 import diffrax
@@ -14,7 +14,7 @@ import jaxrail
 from jaxrail import engine, gouging
 from jaxrail.dynamics import vector_field
 from jaxrail.params import Params, Start
-from jaxrail.simulate import solve_launch
+from jaxrail.simulate import muzzle_event
 from jaxrail.state import index, initial_state
 
 P = Params()  # M9: v_cr ~ 1.47 km/s, A_f = 10 mm x 23 mm, k_f = 2e8 N/m
@@ -135,9 +135,27 @@ def test_mirrored_launch_gives_the_mirrored_onset(hump_runs):
 
 
 def dense_reference_onset(p, start, thresholds):
-    """The M11 onset on a 0.01 us grid of simulate's dense solution, and the
-    accepted step times of the same solve."""
-    sol = jax.jit(lambda p, s: solve_launch(p, s, saveat=diffrax.SaveAt(steps=True, dense=True)))(p, start)
+    """The M11 onset on a 0.01 us grid of the dense solution of diffeqsolve
+    with the engine's step-size controller, and that solve's accepted step
+    times."""
+
+    def solve(p, s):  # the engine's own controller: the same steps as the engine
+        return diffrax.diffeqsolve(
+            diffrax.ODETerm(vector_field),
+            diffrax.Tsit5(),
+            0.0,
+            10e-3,
+            None,
+            initial_state(p, s),
+            args=p,
+            stepsize_controller=engine._controller(1e-6, 1e-9, p),
+            event=muzzle_event(p),
+            saveat=diffrax.SaveAt(steps=True, dense=True),
+            max_steps=16384,
+            throw=False,
+        )
+
+    sol = jax.jit(solve)(p, start)
     ts = np.asarray(sol.ts)
     ts = ts[np.isfinite(ts)]
     ys = np.asarray(sol.ys)[: len(ts)]
@@ -170,7 +188,7 @@ def dense_reference_onset(p, start, thresholds):
 def test_onset_at_solver_resolution(hump_runs):
     """The engine's onset is the first accepted step at or after the onset on
     a 0.01 us grid of the dense solution (steps are ~1.5 us there), on the
-    same side; the launch itself took exactly simulate's steps."""
+    same side; the launch itself took exactly the reference solve's steps."""
     p, starts, res = hump_runs
     start = jax.tree_util.tree_map(lambda x: x[0], starts)
     thresholds = gouging.Thresholds()
