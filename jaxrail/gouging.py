@@ -22,7 +22,14 @@ the final Monitor into the per-launch `Onset` record.
 
 Default thresholds (`Thresholds`): v_g = v_cr; Z from handbook densities and
 longitudinal sound speeds of aluminium and copper (1.23e7 Pa s/m, MODEL.md
-"about 1.2e7"); `p_impact` and `p_contact` as documented on `Thresholds`.
+"about 1.2e7"); p_impact = p_contact = 70 MPa, the yield strength of
+annealed oxygen-free copper (the rail). docs/monte_carlo.md ("Why these
+thresholds") shows the distribution of both pressures over the reference
+ensembles No.04, No.08 and No.10: 70 MPa lies inside the band that tells the
+launches with a rail hump from the defect-free ones, more than 3x above the
+largest defect-free pressure. Because every launch records the largest
+one-sided pressures above v_g (`Onset.max_*`), the gouging probability at any
+other pressure threshold is a count over the results, not a rerun.
 """
 
 from __future__ import annotations
