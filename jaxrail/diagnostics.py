@@ -134,7 +134,7 @@ def _is_float(text: str) -> bool:
 def _check_finite(path, name: str, values: np.ndarray) -> None:
     bad = np.flatnonzero(~np.isfinite(values))
     if bad.size:
-        raise DiagnosticsError(f"{path}: {name} is not finite in data row {bad[0] + 1} ({values[bad[0]]!r})")
+        raise DiagnosticsError(f"{path}: {name} is not finite in data row {bad[0] + 1} ({float(values[bad[0]])})")
 
 
 def _check_times(path, t: np.ndarray, name: str = "time_s") -> None:
