@@ -46,7 +46,7 @@ from jaxtyping import Array, Int
 from jaxrail import gouging
 from jaxrail.dynamics import LEAN_START_FRACTION, vector_field
 from jaxrail.params import Params, Start
-from jaxrail.simulate import ResultCode, Summary, lean_side, max_step, muzzle_event
+from jaxrail.simulate import ResultCode, Summary, lean_side, muzzle_event, step_controller
 from jaxrail.state import index, initial_state
 
 DEFAULT_LANES = 128  # launches advanced together; see docs/performance.md
@@ -100,12 +100,8 @@ def _rms_norm(x):
 
 
 def _controller(rtol, atol, params: Params):
-    """The step-size controller of `simulate.solve_launch` (PID, the trigger
-    times as jump times (M2), the step bounded across a hump (M8)), with an
-    error norm of fixed summation order."""
-    return diffrax.PIDController(
-        rtol=rtol, atol=atol, jump_ts=params.circuit.t_trigger, dtmax=max_step(params), norm=_rms_norm
-    )
+    """`simulate.step_controller` with an error norm of fixed summation order."""
+    return step_controller(rtol, atol, params, norm=_rms_norm)
 
 
 def _start_lane(slot, params: Params, start: Start, *, solver, rtol, atol, t_max, thresholds):
@@ -353,7 +349,6 @@ def _solve(
     # depends on whether it was among the first; the lanes begin idle
     # (slot n) on copies of launch 0's start
     lanes0 = start_rows(jnp.full(n_lanes, n, jnp.int32), jnp.broadcast_to(batch_rows[0], (n_lanes, inputs.width)))
-    state = _Packing(take(lanes0, 0))
 
     fsal_solver = (
         jax.eval_shape(
@@ -376,8 +371,7 @@ def _solve(
     summarise = jax.vmap(_summarise)
 
     def body(carry):
-        rows, out, next_slot = carry
-        lane = state.unpack(rows)
+        lane, out, next_slot = carry
         params_ = lane["params"]
         z1, y_error, dense, solver_state, solver_result = solver.step(
             wide_term,
@@ -400,27 +394,29 @@ def _solve(
         # gathered so that the root find runs on a few lanes only; a lane
         # beyond GROUP in the same iteration discards its step and redoes it,
         # bit for bit, in the next iteration.
-        at, valid = _first(crossed, GROUP)
-        g = lambda x: x[at]  # noqa: E731
-        exit_args = (take(params_, at), valid, g(lane["tprev"]), g(lane["tnext"]), g(dense["y0"]), g(dense["y1"]))
-        # the barriers keep XLA from fusing the gathers into the root find, so
-        # that it compiles to the same code whatever the lane count
-        exit_args = jax.lax.optimization_barrier((*exit_args, dense["k"][:, at]))
-        ext = jax.lax.cond(
-            jnp.any(valid),
-            lambda: exit_point(*exit_args),
-            lambda: (g(lane["tnext"]), g(z1), g(fsal), valid),
+        def locate_exits():
+            at, valid = _first(crossed, GROUP)
+            g = lambda x: x[at]  # noqa: E731
+            exit_args = (take(params_, at), valid, g(lane["tprev"]), g(lane["tnext"]), g(dense["y0"]), g(dense["y1"]))
+            # the barriers keep XLA from fusing the gathers into the root find,
+            # so that it compiles to the same code whatever the lane count
+            exit_args = jax.lax.optimization_barrier((*exit_args, dense["k"][:, at]))
+            ext = jax.lax.optimization_barrier(exit_point(*exit_args))
+            put_at = jnp.where(valid, at, n_lanes)
+            handled = jnp.zeros_like(crossed).at[put_at].set(True, mode="drop")
+            points = tuple(
+                base.at[put_at].set(e, mode="drop") for base, e in zip((lane["tnext"], z1, fsal), ext[:3], strict=True)
+            )
+            found = jnp.ones_like(crossed).at[put_at].set(ext[3], mode="drop")
+            return handled, points, found
+
+        # most iterations see no lane cross: then the accepted point is the step's end
+        handled, (t_pt, z_pt, dz_pt), found = jax.lax.cond(
+            jnp.any(crossed), locate_exits, lambda: (crossed, (lane["tnext"], z1, fsal), jnp.ones_like(crossed))
         )
-        ext = jax.lax.optimization_barrier(ext)
-        put_at = jnp.where(valid, at, n_lanes)
-        handled = jnp.zeros_like(crossed).at[put_at].set(True, mode="drop")
         redo = crossed & ~handled
         crossed = crossed & handled
         keep = keep & ~redo
-        t_pt, z_pt, dz_pt = (
-            base.at[put_at].set(e, mode="drop") for base, e in zip((lane["tnext"], z1, fsal), ext[:3], strict=True)
-        )
-        found = jnp.ones_like(crossed).at[put_at].set(ext[3], mode="drop")
 
         h = lane["tnext"] - lane["tprev"]
         m0_z = dense["k"][0] / h[:, None]  # rate at the step's start (after a jump: the new one)
@@ -459,31 +455,40 @@ def _solve(
         t_end = jnp.where(crossed, t_pt, tprev)
         z_end = _where_lanes(crossed, z_pt, new["z"])
 
-        # finished launches write their slot (idle and running lanes write nowhere)
-        summary, onset = summarise(new, code, t_end, z_end)
-        where = jnp.where(done, lane["slot"], n)
-        out = out.at[where].set(results.pack((summary, onset, new["num_accepted"], new["num_rejected"])), mode="drop")
+        # finished launches write their slot (idle and running lanes write
+        # nowhere); most iterations finish none, so this runs only when one does
+        def write(out):
+            summary, onset = summarise(new, code, t_end, z_end)
+            where = jnp.where(done, lane["slot"], n)
+            rows = results.pack((summary, onset, new["num_accepted"], new["num_rejected"]))
+            return out.at[where].set(rows, mode="drop")
+
+        out = jax.lax.cond(jnp.any(done), write, lambda out: out, out)
 
         # refill up to GROUP idle lanes with the next launches of the batch
-        slot = jnp.where(done, n, lane["slot"])
-        at, idle = _first(slot >= n, GROUP)
-        fill = idle & (next_slot + jnp.cumsum(idle) - 1 < n)
-        new_slot = jnp.where(fill, next_slot + jnp.cumsum(idle) - 1, n).astype(jnp.int32)
-        safe = jnp.where(fill, new_slot, 0)
-        rows = state.pack(dict(new, slot=slot))
-        fresh = jax.lax.cond(
-            jnp.any(fill),
-            lambda: state.pack(start_rows(new_slot, batch_rows[safe])),
-            lambda: rows[at],
+        new = dict(new, slot=jnp.where(done, n, lane["slot"]))
+        idle_lanes = new["slot"] >= n
+
+        def refill(carry):
+            new, next_slot = carry
+            at, idle = _first(idle_lanes, GROUP)
+            fill = idle & (next_slot + jnp.cumsum(idle) - 1 < n)
+            new_slot = jnp.where(fill, next_slot + jnp.cumsum(idle) - 1, n).astype(jnp.int32)
+            fresh = start_rows(new_slot, batch_rows[jnp.where(fill, new_slot, 0)])
+            put = jnp.where(fill, at, n_lanes)
+            new = jax.tree_util.tree_map(lambda x, f: x.at[put].set(f, mode="drop"), new, fresh)
+            return new, (next_slot + jnp.sum(fill)).astype(jnp.int32)
+
+        new, next_slot = jax.lax.cond(
+            jnp.any(idle_lanes) & (next_slot < n), refill, lambda carry: carry, (new, next_slot)
         )
-        rows = rows.at[jnp.where(fill, at, n_lanes)].set(fresh, mode="drop")
-        return rows, out, (next_slot + jnp.sum(fill)).astype(jnp.int32)
+        return new, out, next_slot
 
     # the loop goes on while a lane runs or a launch waits
     def cond(carry):
-        return jnp.any(state.unpack(carry[0])["slot"] < n) | (carry[2] < n)
+        return jnp.any(carry[0]["slot"] < n) | (carry[2] < n)
 
-    _, out, _ = jax.lax.while_loop(cond, body, (state.pack(lanes0), out0, jnp.int32(0)))
+    _, out, _ = jax.lax.while_loop(cond, body, (lanes0, out0, jnp.int32(0)))
     summary, onset, num_accepted, num_rejected = results.unpack(out)
     return BatchResult(summary=summary, gouging=onset, num_accepted=num_accepted, num_rejected=num_rejected)
 
