@@ -46,7 +46,7 @@ from jaxtyping import Array, Int
 from jaxrail import gouging
 from jaxrail.dynamics import LEAN_START_FRACTION, vector_field
 from jaxrail.params import Params, Start
-from jaxrail.simulate import ResultCode, Summary, lean_side, muzzle_event, step_controller
+from jaxrail.simulate import ResultCode, Summary, lean_side, max_step, muzzle_event
 from jaxrail.state import index, initial_state
 
 DEFAULT_LANES = 128  # launches advanced together; see docs/performance.md
@@ -100,8 +100,12 @@ def _rms_norm(x):
 
 
 def _controller(rtol, atol, params: Params):
-    """`simulate.step_controller` with an error norm of fixed summation order."""
-    return step_controller(rtol, atol, params, norm=_rms_norm)
+    """The step-size controller of `simulate.solve_launch` (PID, the trigger
+    times as jump times (M2), the step bounded across a hump (M8)), with an
+    error norm of fixed summation order."""
+    return diffrax.PIDController(
+        rtol=rtol, atol=atol, jump_ts=params.circuit.t_trigger, dtmax=max_step(params), norm=_rms_norm
+    )
 
 
 def _start_lane(slot, params: Params, start: Start, *, solver, rtol, atol, t_max, thresholds):
@@ -284,9 +288,9 @@ def _summarise(lane: dict, code, t1, z1) -> tuple[Summary, gouging.Onset]:
 
 class _Packing:
     """Rows of one float64 array for a batched pytree (ravel_pytree per row):
-    the lane state and the outputs travel through the loop as one (rows, F)
-    array each, so that refilling lanes or writing results is one gather or
-    scatter instead of one per leaf. Every leaf (float64, int32, bool) is
+    the batch's inputs and the outputs are one (n, F) array each, so that
+    reading a launch's inputs or writing its results is one gather or scatter
+    instead of one per leaf. Every leaf (float64, int32, bool) is
     exactly representable, so packing changes no bit."""
 
     def __init__(self, example):

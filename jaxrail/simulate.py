@@ -124,30 +124,6 @@ def max_step(params: Params):
     return params.hump.tau / (HUMP_STEPS * v_max)
 
 
-# PI coefficients of the step-size controller: one of the sets diffrax suggests
-# for error estimates that do not vary smoothly (here: the kinks where contacts
-# open and close, M4). Against the default I controller (0, 1) on No.04 at
-# rtol 1e-6, atol 1e-9: rejected steps 412 -> 206, all steps 840 -> 709 per
-# launch, at the same error against a tight solve (docs/performance.md).
-PCOEFF, ICOEFF = 0.2, 0.4
-
-
-def step_controller(rtol, atol, params: Params, norm=None) -> diffrax.PIDController:
-    """The adaptive step-size controller of every solve: PI (`PCOEFF`,
-    `ICOEFF`), the trigger times as jump times (M2), the step bounded across
-    a hump (M8, `max_step`); `norm` None is diffrax's RMS norm."""
-    extra = {} if norm is None else {"norm": norm}
-    return diffrax.PIDController(
-        rtol=rtol,
-        atol=atol,
-        pcoeff=PCOEFF,
-        icoeff=ICOEFF,
-        jump_ts=params.circuit.t_trigger,
-        dtmax=max_step(params),
-        **extra,
-    )
-
-
 def solve_launch(
     params: Params,
     start: Start,
@@ -165,7 +141,7 @@ def solve_launch(
     core of `simulate`, the fits and the chaos measures. The trigger times are
     jump times; the muzzle is a terminal event; failures come back in
     `sol.result` (use `result_code`)."""
-    controller = step_controller(rtol, atol, params)
+    controller = diffrax.PIDController(rtol=rtol, atol=atol, jump_ts=params.circuit.t_trigger, dtmax=max_step(params))
     return diffrax.diffeqsolve(
         diffrax.ODETerm(vector_field),
         solver,
