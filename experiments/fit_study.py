@@ -1,8 +1,10 @@
 """Identifiability and recovery study of the K_w, lambda fit (docs/fitting.md).
 
-    python experiments/fit_study.py [--sections sens,recover,refits,profile,cost,raw] [--seeds 4] [--out DIR]
+    python experiments/fit_study.py [--sections sens,valley,recover,refits,profile,cost,raw] [--seeds 3] [--out DIR]
 
 Sections (each appends its results to DIR/fit_study.json, written atomically):
+- valley:  noise-free: how close the best lambda at K_w x0.3 .. x2.2 comes
+           to the truth's diagnostics (the K_w-lambda valley), two probe designs;
 - sens:    sensitivities of current and arrival times to K_w, lambda, x0,
            theta0 at No.04 (Jacobian of whitened residuals), the Fisher
            information and the standard errors with the start known, as
@@ -141,14 +143,18 @@ def one_fit(base, truth_name, seed, starts):
     return row, problem, r
 
 
-RECOVER_RUNS = [("perturbed", "prior", s) for s in range(3)] + [("M9", "prior", s) for s in range(2)]
-RECOVER_RUNS += [("perturbed", "known", s) for s in range(2)]
+# most informative first: an interrupted study keeps the default fits of the perturbed truth
+RECOVER_RUNS = [("perturbed", "prior", s) for s in range(3)] + [("perturbed", "known", 0), ("M9", "prior", 0)]
+RECOVER_RUNS += [("perturbed", "known", s) for s in range(1, 3)] + [("M9", "prior", s) for s in range(1, 3)]
 
 
 def section_recover(base, seeds, out) -> list:
-    rows = []
+    """The fits of RECOVER_RUNS with seed < seeds; rows already in `out` (same
+    truth, starts, seed) are kept, not recomputed."""
+    rows = list(out.get("recover", []))
+    done = {(r["truth"], r["starts"], r["seed"]) for r in rows}
     for truth_name, starts, seed in RECOVER_RUNS:
-        if seed < seeds:
+        if seed < seeds and (truth_name, starts, seed) not in done:
             t0 = time.perf_counter()
             row, _, _ = one_fit(base, truth_name, seed, starts)
             rows.append(row)
@@ -164,6 +170,39 @@ def section_recover(base, seeds, out) -> list:
             out["recover"] = rows
             save(out)
     return rows
+
+
+def section_valley(base) -> dict:
+    """Noise-free data of the perturbed truth, start known: for K_w moved by a
+    factor, the best lambda on a fine grid and how far that model's diagnostics
+    are from the truth's (the K_w-lambda valley), for the default probes and
+    for probes spaced geometrically from 1 cm."""
+    truth = base.with_overrides(TRUTHS["perturbed"])
+    out = {}
+    designs = {"default": None, "geometric_from_1cm": np.geomspace(0.01, 2.875, N_PROBES)}
+    for label, positions in designs.items():
+        s = synth.synthesize(truth, current_noise=0.0, arrival_noise=0.0, n_probes=N_PROBES, positions=positions)
+        problem = fit.make_problem(base, measurements(s), ("K_w", "lambda"), starts="known")
+        n_i = int(problem.data.current.shape[0])
+        t_true = np.asarray(problem.theta(jnp.array([s.truth["K_w"], s.truth["lambda"]])))
+        rows = []
+        for factor in (0.3, 0.45, 0.67, 1.5, 2.2):
+            grid = t_true[1] + np.linspace(-0.3, 0.3, 121)
+            losses = [float(fit.loss_jit(jnp.array([t_true[0] + np.log(factor), g]), problem)) for g in grid]
+            k = int(np.argmin(losses))
+            r = np.asarray(fit.residuals_jit(jnp.array([t_true[0] + np.log(factor), grid[k]]), problem))
+            rows.append(
+                {
+                    "K_w_factor": factor,
+                    "best_lambda_factor": float(np.exp(grid[k] - t_true[1])),
+                    "loss": losses[k],
+                    "max_abs_dI_A": float(np.max(np.abs(r[:n_i])) * CURRENT_NOISE),
+                    "dt_us": (r[n_i : n_i + N_PROBES] * ARRIVAL_NOISE * 1e6).tolist(),
+                }
+            )
+            log(f"valley {label} K_w x{factor}: lambda x{rows[-1]['best_lambda_factor']:.3f}, loss {losses[k]:.3f}")
+        out[label] = {"positions_m": s.arrivals.positions.tolist(), "rows": rows}
+    return out
 
 
 def section_refits(base, n) -> dict:
@@ -261,6 +300,8 @@ def main(argv=None):
             out["sens"] = section_sens(base)
         elif name == "recover":
             section_recover(base, args.seeds, out)
+        elif name == "valley":
+            out["valley"] = section_valley(base)
         elif name == "refits":
             out["refits"] = section_refits(base, args.refits)
         elif name == "profile":
