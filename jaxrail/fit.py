@@ -637,6 +637,7 @@ def fit(
     if scanned is not None:
         scanned = _scan_summary(problem, scan_param, scanned, theta, final_loss)
     corr = cov / np.outer(se_theta, se_theta)
+    np.fill_diagonal(corr, 1.0)  # exactly, not 1 - 1e-16
     names = problem.names
     if int(pred.result) != ResultCode.MUZZLE:
         converged = False
