@@ -34,7 +34,13 @@ def circuit_rates(
     S = (sum b_k/L_k) / (1 + L(y) sum 1/L_k) and di_k/dt = (b_k - L(y) S)/L_k.
     The thyristor blocks reverse current: a module with i_k <= 0 whose current
     would fall is dropped and S recomputed over the rest (docs/model_notes.md
-    item 1). The crowbar diode holds u_k at 0 once it is reached.
+    item 1). The crowbar diode holds the capacitor voltage at 0 once it is
+    reached: the circuit sees max(u_k, 0), and the state u_k goes on as
+    u_k(t) = U0_k - (1/C_k) int i_k dt, so that below 0 it is the charge the
+    diode has carried past the capacitor (over C_k). The solution is that of
+    u_k held at 0 (`State.u` reports max(u_k, 0)), without a kink in the
+    state; the kink left in max(u_k, 0) falls on a step boundary
+    (`jaxrail.simulate.CrowbarSteps`).
     """
     i = jnp.sum(i_k)
     L = load_inductance(y, launcher)
@@ -49,5 +55,5 @@ def circuit_rates(
     conducting = closed & ((i_k > 0.0) | rising)
     S = shared_rate(conducting)
     di_k = jnp.where(conducting, (b - L * S) * inv_L, 0.0)
-    du = jnp.where(u > 0.0, -i_k / circuit.C, 0.0)
+    du = -i_k / circuit.C
     return du, di_k, S

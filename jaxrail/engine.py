@@ -46,7 +46,7 @@ from jaxtyping import Array, Int
 from jaxrail import gouging
 from jaxrail.dynamics import LEAN_START_FRACTION, vector_field
 from jaxrail.params import Params, Start
-from jaxrail.simulate import ResultCode, Summary, lean_side, max_step, muzzle_event
+from jaxrail.simulate import ResultCode, Summary, lean_side, muzzle_event, step_controller
 from jaxrail.state import index, initial_state
 
 DEFAULT_LANES = 128  # launches advanced together; see docs/performance.md
@@ -100,12 +100,8 @@ def _rms_norm(x):
 
 
 def _controller(rtol, atol, params: Params):
-    """The step-size controller of `simulate.solve_launch` (PID, the trigger
-    times as jump times (M2), the step bounded across a hump (M8)), with an
-    error norm of fixed summation order."""
-    return diffrax.PIDController(
-        rtol=rtol, atol=atol, jump_ts=params.circuit.t_trigger, dtmax=max_step(params), norm=_rms_norm
-    )
+    """`simulate.step_controller` with an error norm of fixed summation order."""
+    return step_controller(rtol, atol, params, norm=_rms_norm)
 
 
 def _start_lane(slot, params: Params, start: Start, *, solver, rtol, atol, t_max, thresholds):

@@ -124,6 +124,66 @@ def max_step(params: Params):
     return params.hump.tau / (HUMP_STEPS * v_max)
 
 
+class CrowbarSteps(diffrax.AbstractAdaptiveStepSizeController):
+    """Step-size control that ends a step at each module's crowbar (M2).
+
+    Wraps diffrax's controller (`inner`) and shortens its next step to end
+    just past the predicted crowbar u_k = 0 of any discharging module, from
+    the state at the step's start: t_k = u_k C_k / i_k, the step ends at
+    (1 + margin) t_k (a Newton step of the crossing, which the next steps
+    refine). The capacitor voltage seen by the circuit, max(u_k, 0), has a
+    kink there (`jaxrail.circuit.circuit_rates`); inside a step the kink
+    costs the error estimate its order, and without this the solver either
+    rejects step after step around it or, at rtol 1e-6, leaves errors ~20x
+    its tolerance in the muzzle velocity (docs/performance.md). The predicted
+    step is held out of the derivatives (as diffrax holds its step sizes).
+    """
+
+    inner: diffrax.AbstractAdaptiveStepSizeController
+    margin: float = eqx.field(static=True, default=1e-3)
+
+    @property
+    def rtol(self):
+        return self.inner.rtol
+
+    @property
+    def atol(self):
+        return self.inner.atol
+
+    @property
+    def norm(self):
+        return self.inner.norm
+
+    def wrap(self, direction):
+        return eqx.tree_at(lambda s: s.inner, self, self.inner.wrap(direction))
+
+    def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
+        return self.inner.init(terms, t0, t1, y0, dt0, args, func, error_order)
+
+    def adapt_step_size(self, t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state):
+        keep, next_t0, next_t1, made_jump, controller_state, result = self.inner.adapt_step_size(
+            t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
+        )
+        k = args.circuit.n_modules
+        z = jax.lax.stop_gradient(jnp.where(keep, y1_candidate, y0))
+        u, i = z[:k], z[k : 2 * k]
+        falling = (u > 0.0) & (i > 0.0)
+        t_k = jnp.where(falling, u * args.circuit.C / jnp.where(falling, i, 1.0), jnp.inf)
+        next_t1 = jnp.minimum(next_t1, next_t0 + (1.0 + self.margin) * jax.lax.stop_gradient(jnp.min(t_k)))
+        return keep, next_t0, next_t1, made_jump, controller_state, result
+
+
+def step_controller(rtol, atol, params: Params, norm=None) -> CrowbarSteps:
+    """The adaptive step-size control of every launch: diffrax's PID
+    controller (an I controller, diffrax's default coefficients) with the
+    trigger times as jump times (M2) and the step bounded across a hump (M8,
+    `max_step`), ending a step at each crowbar (`CrowbarSteps`); `norm` None
+    is diffrax's RMS norm."""
+    extra = {} if norm is None else {"norm": norm}
+    pid = diffrax.PIDController(rtol=rtol, atol=atol, jump_ts=params.circuit.t_trigger, dtmax=max_step(params), **extra)
+    return CrowbarSteps(pid)
+
+
 def solve_launch(
     params: Params,
     start: Start,
@@ -141,7 +201,7 @@ def solve_launch(
     core of `simulate`, the fits and the chaos measures. The trigger times are
     jump times; the muzzle is a terminal event; failures come back in
     `sol.result` (use `result_code`)."""
-    controller = diffrax.PIDController(rtol=rtol, atol=atol, jump_ts=params.circuit.t_trigger, dtmax=max_step(params))
+    controller = step_controller(rtol, atol, params)
     return diffrax.diffeqsolve(
         diffrax.ODETerm(vector_field),
         solver,

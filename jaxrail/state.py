@@ -34,7 +34,10 @@ def index(n_modules: int, name: str) -> int:
 class State(eqx.Module):
     """Launch state (M1), SI units.
 
-    u, i: capacitor voltage [V] and inductor current [A] of each module (K,);
+    u, i: capacitor voltage [V] and inductor current [A] of each module (K,)
+    (`from_flat` reports the capacitor voltage max(u_k, 0) of the flat
+    state's u_k, which goes on below 0 after the crowbar, see
+    `jaxrail.circuit.circuit_rates`);
     x [m], v_x [m/s]: lateral position and speed of the mass centre;
     y [m], v_y [m/s]: axial position and speed; theta [rad], omega [rad/s];
     W_1, W_2: front wear depth, right and left [m]; lean: integral of the
@@ -63,7 +66,7 @@ class State(eqx.Module):
         lean = z[..., index(k, "lean")]
         extra = z.shape[-1] - n_states(k)
         energy = z[..., -N_ENERGY:] if extra == N_ENERGY else None
-        return cls(u=z[..., :k], i=z[..., k : 2 * k], lean=lean, energy=energy, **mech)
+        return cls(u=jnp.maximum(z[..., :k], 0.0), i=z[..., k : 2 * k], lean=lean, energy=energy, **mech)
 
     def to_flat(self) -> Array:
         mech = [jnp.asarray(getattr(self, name))[..., None] for name in MECH]

@@ -51,6 +51,30 @@ def test_error_falls_as_tolerance_tightens():
     assert slope > 0.5, f"error ~ rtol^{slope:.2f}: does not converge"
 
 
+def test_a_step_ends_at_every_crowbar(no04):
+    """CrowbarSteps (M2): each module's crowbar u_k = 0 falls in the last
+    0.5% of an accepted step, not inside one (where the kink of max(u_k, 0)
+    would cost the error estimate its order). The crossing is found on the
+    step's own dense interpolant by bisection."""
+    import diffrax
+
+    from jaxrail.simulate import solve_launch
+
+    p, k = no04.params, no04.params.circuit.n_modules
+    sol = solve_launch(p, no04.start, saveat=diffrax.SaveAt(steps=True, dense=True))
+    ts = np.asarray(sol.ts)
+    ts = np.concatenate([[0.0], ts[np.isfinite(ts)]])
+    u = np.asarray(jax.vmap(sol.evaluate)(jnp.asarray(ts)))[:, :k]
+    for m in range(k):
+        j = int(np.argmax(u[:, m] <= 0.0))
+        assert j > 0, m  # every module crowbars before the muzzle
+        lo, hi = ts[j - 1], ts[j]
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if float(sol.evaluate(mid)[m]) > 0.0 else (lo, mid)
+        assert ts[j] - hi <= 5e-3 * (ts[j] - ts[j - 1]), (m, ts[j - 1], hi, ts[j])
+
+
 def test_vmap_over_starts_equals_a_loop(no04):
     """jax.vmap of simulate over starts = a Python loop of single launches, to
     solver accuracy. (XLA compiles the batched program with other round-off,

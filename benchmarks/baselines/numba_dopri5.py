@@ -18,6 +18,7 @@ pack_params(p) -> ndarray (P,)                          dict -> flat vector
 build_param_matrix(p, x0, theta0) -> ndarray (n, P)     one row per launch
 solve_numba(p, rtol=1e-6, atol=1e-9) -> dict            one launch, summary as solve_scipy
 run_ensemble_numba(param_matrix, rtol, atol) -> dict    prange over launches, arrays
+(both take crowbar_steps=True for the crowbar as jaxrail integrates it)
 """
 
 from __future__ import annotations
@@ -100,7 +101,7 @@ def _rail_inward(Y, on_rail, pv):
 
 
 @njit(cache=True)
-def _rhs(t_on, y, pv, K, wear, hump, dy):
+def _rhs(t_on, y, pv, K, wear, hump, dy, smooth=False):
     """dy = f(y); modules with t_trigger <= t_on are fired (the current segment)."""
     o = 2 * K
     # offsets of t_trigger, C, L_k, R_k in pv (U0 at N_SCALAR + 2K is only the start)
@@ -140,8 +141,9 @@ def _rhs(t_on, y, pv, K, wear, hump, dy):
             b = max(y[k], 0.0) - pv[RK + k] * y[K + k] - drop
             if not (y[K + k] <= 0.0 and (b - L_y * S1) < 0.0):
                 dy[K + k] = (b - L_y * S2) / pv[LK + k]
-        # crowbar: discharge only while u_k > 0
-        dy[k] = -y[K + k] / pv[CC + k] if y[k] > 0.0 else 0.0
+        # crowbar: discharge only while u_k > 0 (M2 as written); smooth: u_k
+        # integrates on and the circuit sees max(u_k, 0) (jaxrail's form)
+        dy[k] = -y[K + k] / pv[CC + k] if (smooth or y[k] > 0.0) else 0.0
 
     # ---- M3 propulsion, rear reaction ----
     T = 0.5 * L_p * i * i
@@ -218,6 +220,7 @@ D5, D6, D7 = 701980252875 / 199316789632, -1453857185 / 822651844, 69997945 / 29
 
 SAFE, FAC_MIN, FAC_MAX, BETA = 0.9, 0.2, 10.0, 0.04  # PI: alpha = 0.2 - 0.75 beta
 EXPO1 = 0.2 - BETA * 0.75
+CROWBAR_MARGIN = 1e-3  # as jaxrail.simulate.CrowbarSteps
 
 
 @njit(cache=True)
@@ -237,7 +240,7 @@ def _err_norm(e, y0, y1, rtol, atol):
 
 
 @njit(cache=True)
-def _initial_step(t_on, y, f0, pv, K, wear, hump, rtol, atol, ytmp, f1):
+def _initial_step(t_on, y, f0, pv, K, wear, hump, rtol, atol, ytmp, f1, smooth=False):
     """Starting step (Hairer / Shampine heuristic, as scipy's select_initial_step)."""
     n = y.size
     d0 = 0.0
@@ -251,7 +254,7 @@ def _initial_step(t_on, y, f0, pv, K, wear, hump, rtol, atol, ytmp, f1):
     h0 = 1e-6 if (d0 < 1e-5 or d1 < 1e-5) else 0.01 * d0 / d1
     for j in range(n):
         ytmp[j] = y[j] + h0 * f0[j]
-    _rhs(t_on, ytmp, pv, K, wear, hump, f1)
+    _rhs(t_on, ytmp, pv, K, wear, hump, f1, smooth)
     d2 = 0.0
     for j in range(n):
         sc = atol + rtol * abs(y[j])
@@ -304,8 +307,12 @@ def _track(y, K, eta_f, y_lo, v_cr, acc):
 
 
 @njit(cache=True)
-def _launch(pv, rtol, atol, out, max_steps=200000):
-    """Integrate one launch to the muzzle; write the summary into out (len(OUT_KEYS))."""
+def _launch(pv, rtol, atol, out, max_steps=200000, crowbar_steps=False):
+    """Integrate one launch to the muzzle; write the summary into out (len(OUT_KEYS)).
+
+    crowbar_steps: the crowbar as jaxrail integrates it (jaxrail.circuit,
+    jaxrail.simulate.CrowbarSteps): u_k integrates on below 0, and every step
+    is shortened to end just past the next predicted crowbar u_k C_k / i_k."""
     K = int(pv[P_K])
     wear = int(pv[P_WEAR])
     hump = int(pv[P_HUMP])  # HUMP_RAILS index: bit 0 right rail, bit 1 left rail
@@ -331,8 +338,8 @@ def _launch(pv, rtol, atol, out, max_steps=200000):
     t = 0.0
     t_on = 0.0
     t_end = _next_break(pv, K, t_on)
-    _rhs(t_on, y, pv, K, wear, hump, k1)
-    h = _initial_step(t_on, y, k1, pv, K, wear, hump, rtol, atol, ys, k2)
+    _rhs(t_on, y, pv, K, wear, hump, k1, crowbar_steps)
+    h = _initial_step(t_on, y, k1, pv, K, wear, hump, rtol, atol, ys, k2, crowbar_steps)
     facold = 1e-4
     rejected = False
     nacc = 0
@@ -354,22 +361,22 @@ def _launch(pv, rtol, atol, out, max_steps=200000):
         # ---- stages ----
         for j in range(n):
             ys[j] = y[j] + h * A21 * k1[j]
-        _rhs(t_on, ys, pv, K, wear, hump, k2)
+        _rhs(t_on, ys, pv, K, wear, hump, k2, crowbar_steps)
         for j in range(n):
             ys[j] = y[j] + h * (A31 * k1[j] + A32 * k2[j])
-        _rhs(t_on, ys, pv, K, wear, hump, k3)
+        _rhs(t_on, ys, pv, K, wear, hump, k3, crowbar_steps)
         for j in range(n):
             ys[j] = y[j] + h * (A41 * k1[j] + A42 * k2[j] + A43 * k3[j])
-        _rhs(t_on, ys, pv, K, wear, hump, k4)
+        _rhs(t_on, ys, pv, K, wear, hump, k4, crowbar_steps)
         for j in range(n):
             ys[j] = y[j] + h * (A51 * k1[j] + A52 * k2[j] + A53 * k3[j] + A54 * k4[j])
-        _rhs(t_on, ys, pv, K, wear, hump, k5)
+        _rhs(t_on, ys, pv, K, wear, hump, k5, crowbar_steps)
         for j in range(n):
             ys[j] = y[j] + h * (A61 * k1[j] + A62 * k2[j] + A63 * k3[j] + A64 * k4[j] + A65 * k5[j])
-        _rhs(t_on, ys, pv, K, wear, hump, k6)
+        _rhs(t_on, ys, pv, K, wear, hump, k6, crowbar_steps)
         for j in range(n):
             y1[j] = y[j] + h * (A71 * k1[j] + A73 * k3[j] + A74 * k4[j] + A75 * k5[j] + A76 * k6[j])
-        _rhs(t_on, y1, pv, K, wear, hump, k7)
+        _rhs(t_on, y1, pv, K, wear, hump, k7, crowbar_steps)
         for j in range(n):
             er[j] = h * (E1 * k1[j] + E3 * k3[j] + E4 * k4[j] + E5 * k5[j] + E6 * k6[j] + E7 * k7[j])
         err = _err_norm(er, y, y1, rtol, atol)
@@ -439,14 +446,18 @@ def _launch(pv, rtol, atol, out, max_steps=200000):
                 # jump time: new set of fired modules, fresh RHS, restart the step size
                 t_on = t
                 t_end = _next_break(pv, K, t_on)
-                _rhs(t_on, y, pv, K, wear, hump, k1)
-                h_new = _initial_step(t_on, y, k1, pv, K, wear, hump, rtol, atol, ys, k2)
+                _rhs(t_on, y, pv, K, wear, hump, k1, crowbar_steps)
+                h_new = _initial_step(t_on, y, k1, pv, K, wear, hump, rtol, atol, ys, k2, crowbar_steps)
                 facold = 1e-4
             h = h_new
         else:
             h = h / min(1.0 / FAC_MIN, fac11 / SAFE)
             rejected = True
             nrej += 1
+        if crowbar_steps:
+            for k in range(K):
+                if y[k] > 0.0 and y[K + k] > 0.0:
+                    h = min(h, (1.0 + CROWBAR_MARGIN) * y[k] * pv[N_SCALAR + K + k] / y[K + k])
 
     out[O_V] = y[o + IVY]
     out[O_T] = t_exit
@@ -465,9 +476,9 @@ def _launch(pv, rtol, atol, out, max_steps=200000):
 
 
 @njit(cache=True, parallel=True)
-def _ensemble(param_matrix, rtol, atol, out):
+def _ensemble(param_matrix, rtol, atol, out, crowbar_steps):
     for r in prange(param_matrix.shape[0]):
-        _launch(param_matrix[r], rtol, atol, out[r])
+        _launch(param_matrix[r], rtol, atol, out[r], 200000, crowbar_steps)
 
 
 def _as_summary(row) -> dict:
@@ -478,22 +489,24 @@ def _as_summary(row) -> dict:
     return d
 
 
-def solve_numba(p: dict, rtol: float = 1e-6, atol: float = 1e-9) -> dict:
-    """One launch from a parameter dict; the same summary keys as solve_scipy."""
+def solve_numba(p: dict, rtol: float = 1e-6, atol: float = 1e-9, crowbar_steps: bool = False) -> dict:
+    """One launch from a parameter dict; the same summary keys as solve_scipy;
+    crowbar_steps as `_launch`."""
     out = np.zeros(len(OUT_KEYS))
-    _launch(pack_params(p), float(rtol), float(atol), out)
+    _launch(pack_params(p), float(rtol), float(atol), out, 200000, bool(crowbar_steps))
     return _as_summary(out)
 
 
-def run_ensemble_numba(param_matrix, rtol: float = 1e-6, atol: float = 1e-9) -> dict:
-    """Launches in parallel (numba.prange), one packed parameter row each.
+def run_ensemble_numba(param_matrix, rtol: float = 1e-6, atol: float = 1e-9, crowbar_steps: bool = False) -> dict:
+    """Launches in parallel (numba.prange), one packed parameter row each;
+    crowbar_steps as `_launch`.
 
     Returns a dict of arrays (n,), keys OUT_KEYS; "status" is 0 for a launch that
     reached the muzzle (1 t_max, 2 max steps, 3 step size underflow).
     """
     param_matrix = np.ascontiguousarray(param_matrix, dtype=np.float64)
     out = np.zeros((param_matrix.shape[0], len(OUT_KEYS)))
-    _ensemble(param_matrix, float(rtol), float(atol), out)
+    _ensemble(param_matrix, float(rtol), float(atol), out, bool(crowbar_steps))
     res = {key: out[:, j].copy() for j, key in enumerate(OUT_KEYS)}
     for key in ("num_steps", "num_rejected", "status"):
         res[key] = res[key].astype(np.int64)
