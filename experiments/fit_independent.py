@@ -1,0 +1,206 @@
+"""Fits of data made by an independent implementation of MODEL.md (docs/fitting.md,
+"Data from an independent implementation").
+
+    python experiments/fit_independent.py [--truths A,B] [--seeds 0,1] [--ways default,kr1e6,known] [--out DIR]
+
+The data come from benchmarks/baselines/model_numpy.py (NumPy/SciPy, written
+separately from jaxrail) at MODEL.md M9 values, including contact.k_r = 1e6 N/m
+(jaxrail's default is 2e6, docs/model_notes.md), No.04's start, with K_w and
+lambda perturbed: the launch is integrated by SciPy (DOP853, rtol 1e-10, atol
+1e-12 or, where its step underflows at a contact kink, 1e-11) piece
+by piece between the trigger times, the current sampled every 1 us from
+t = 0 to the muzzle exit, and the arrival times at 12 probes (jaxrail's default
+positions L_b (k - 1/2)/12) found as events y = p of the mass centre. Noise:
+2 kA on the current, 0.5 us on the arrival times (NumPy generator, seed given).
+Files are written in jaxrail's formats (current.csv, bdot.csv) under
+DIR/<truth>/seed<k>/, and each is fitted by `jaxrail fit --example 4 --json`
+(run in-process through jaxrail.cli.main, so the compiled code is reused):
+
+- default: `jaxrail fit --example 4 --current .. --bdot ..` (k_r = 2e6, start as nuisance);
+- kr1e6:   the same with `--set contact.k_r=1e6` (the data's k_r);
+- known:   `--set contact.k_r=1e6 --starts known` (k_r and the start as in the data).
+
+Results are appended to DIR/fit_independent.json (atomically) and printed as a
+table on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib.util
+import io
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from jaxrail import cli  # noqa: E402
+from jaxrail.diagnostics import ArrivalData, CurrentData, write_arrivals, write_csv_atomic, write_current  # noqa: E402
+from jaxrail.synth import default_positions  # noqa: E402
+
+_spec = importlib.util.spec_from_file_location("model_numpy", ROOT / "benchmarks" / "baselines" / "model_numpy.py")
+model_numpy = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(model_numpy)
+
+CURRENT_NOISE, ARRIVAL_NOISE, N_PROBES, DT = 2e3, 0.5e-6, 12, 1e-6
+TRUTHS = {
+    "Kw0.075_lam0.008": {"K_w": 0.075, "lambda": 0.008},
+    "Kw0.03_lam0.012": {"K_w": 0.03, "lambda": 0.012},
+}
+WAYS = {
+    "default": [],
+    "kr1e6": ["--set", "contact.k_r=1e6"],
+    "known": ["--set", "contact.k_r=1e6", "--starts", "known"],
+}
+
+
+def log(msg):
+    print(msg, file=sys.stderr, flush=True)
+
+
+def independent_launch(p: dict, positions, rtol=1e-10, atol=1e-12):
+    """The launch of model_numpy's right-hand side, piecewise between trigger
+    times (fixed set of fired modules per piece, as its solve_scipy), to the
+    muzzle. Returns (current at 0, DT, .. < exit time, arrival times, exit time)."""
+    K = len(p["t_trigger"])
+    iy = 2 * K + model_numpy.IY
+    L_b, t_max = p["L_b"], p["t_max"]
+    positions = np.asarray(positions, dtype=float)
+
+    def muzzle(t, y, *args):
+        return y[iy] - L_b
+
+    muzzle.terminal, muzzle.direction = True, 1.0
+
+    def probe(q):
+        def ev(t, y, *args):
+            return y[iy] - q
+
+        ev.terminal, ev.direction = False, 1.0
+        return ev
+
+    events = [muzzle] + [probe(q) for q in positions]
+    breaks = np.unique(np.concatenate([[0.0], p["t_trigger"][p["t_trigger"] < t_max], [t_max]]))
+    y0 = model_numpy.initial_state(p)
+    pieces, arrivals, t_exit = [], np.full(len(positions), np.nan), None
+    for t_a, t_b in zip(breaks[:-1], breaks[1:]):
+        closed = p["t_trigger"] <= t_a
+        sol = solve_ivp(
+            model_numpy.rhs, (t_a, t_b), y0, method="DOP853", rtol=rtol, atol=atol,
+            events=events, args=(p, closed), dense_output=True,
+        )
+        if sol.status < 0:
+            raise RuntimeError(sol.message)
+        pieces.append((t_a, sol.t[-1], sol.sol))
+        for k, te in enumerate(sol.t_events[1:]):
+            if len(te) and np.isnan(arrivals[k]):
+                arrivals[k] = te[0]
+        y0 = sol.y[:, -1]
+        if sol.status == 1:
+            t_exit = float(sol.t_events[0][0])
+            break
+    if t_exit is None or np.any(np.isnan(arrivals)):
+        raise RuntimeError("the independent launch did not reach the muzzle")
+    t = np.arange(0.0, t_exit, DT)
+    current = np.empty_like(t)
+    for t_a, t_e, f in pieces:
+        m = (t >= t_a) & (t <= t_e)
+        if m.any():
+            current[m] = f(t[m])[K : 2 * K].sum(axis=0)
+    return t, current, arrivals, t_exit
+
+
+def make_data(truth_name: str, seeds, out: Path) -> dict:
+    p = model_numpy.example_params(4)
+    p.update(k_r=1e6, **TRUTHS[truth_name])  # MODEL.md M9: k_r = 1e6 N/m
+    positions = default_positions(p["L_b"], N_PROBES)
+    t0 = time.perf_counter()
+    try:
+        atol = 1e-12
+        t, i_clean, arr_clean, t_exit = independent_launch(p, positions, atol=atol)
+    except RuntimeError:  # DOP853's step underflows at a contact kink for some truths
+        atol = 1e-11
+        t, i_clean, arr_clean, t_exit = independent_launch(p, positions, atol=atol)
+    wall = time.perf_counter() - t0
+    # solver check: a 100x looser solve must agree far below the noise
+    _, i_loose, arr_loose, _ = independent_launch(p, positions, rtol=1e-8, atol=1e-10)
+    n = min(len(i_loose), len(i_clean))
+    check = {
+        "arrival_max_diff_s_vs_rtol1e-8": float(np.max(np.abs(arr_loose - arr_clean))),
+        "current_max_diff_A_vs_rtol1e-8": float(np.max(np.abs(i_loose[:n] - i_clean[:n]))),
+    }
+    log(f"{truth_name}: exit {t_exit * 1e3:.4f} ms, peak {i_clean.max() / 1e3:.1f} kA, {wall:.0f} s; check {check}")
+    files = {}
+    for seed in seeds:
+        rng = np.random.default_rng(seed)
+        d = out / truth_name / f"seed{seed}"
+        d.mkdir(parents=True, exist_ok=True)
+        cur = CurrentData(t=t, current=i_clean + CURRENT_NOISE * rng.standard_normal(t.shape), source="model_numpy")
+        arr = ArrivalData(
+            positions=positions, times=arr_clean + ARRIVAL_NOISE * rng.standard_normal(positions.shape),
+            source="model_numpy",
+        )
+        note = f"model_numpy (independent), No.04 start, k_r 1e6, {TRUTHS[truth_name]}, seed {seed}"
+        files[seed] = (str(write_current(cur, d / "current.csv", note)), str(write_arrivals(arr, d / "bdot.csv", note)))
+    info = {"truth": TRUTHS[truth_name], "rtol": 1e-10, "atol": atol, "exit_time_s": t_exit, "arrivals_clean_s": arr_clean.tolist(),
+            "positions_m": positions.tolist(), "solver_check": check}
+    return info, files
+
+
+def run_fit(current: str, bdot: str, way: str) -> dict:
+    argv = ["fit", "--example", "4", "--current", current, "--bdot", bdot, *WAYS[way], "--json"]
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = cli.main(argv)
+    if rc:
+        raise RuntimeError(f"jaxrail {' '.join(argv)} exited {rc}")
+    return json.loads(buf.getvalue())
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--truths", default=",".join(TRUTHS))
+    ap.add_argument("--seeds", default="0,1")
+    ap.add_argument("--ways", default=",".join(WAYS))
+    ap.add_argument("--out", default="out/fit_independent")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "fit_independent.json"
+    results = json.loads(path.read_text()) if path.exists() else {"data": {}, "fits": []}
+    seeds = [int(s) for s in args.seeds.split(",")]
+    for truth_name in args.truths.split(","):
+        info, files = make_data(truth_name, seeds, out)
+        results["data"][truth_name] = info
+        for seed in seeds:
+            for way in args.ways.split(","):
+                r = run_fit(*files[seed], way)
+                row = {"truth_name": truth_name, "seed": seed, "way": way, "command_extra": WAYS[way]}
+                for k in ("estimates", "std_errors", "std_errors_relative", "correlation", "loss", "reduced_chi2",
+                          "iterations", "converged", "wall_time", "profile_intervals"):
+                    row[k] = r.get(k)
+                for n in ("K_w", "lambda"):
+                    truth = TRUTHS[truth_name][n]
+                    row[f"{n}_true"] = truth
+                    row[f"{n}_error_pct"] = 100 * (r["estimates"][n] / truth - 1)
+                results["fits"] = [f for f in results["fits"]
+                                   if (f["truth_name"], f["seed"], f["way"]) != (truth_name, seed, way)] + [row]
+                write_csv_atomic(path, json.dumps(results, indent=1) + "\n")
+                log(
+                    f"{truth_name} seed {seed} {way:8s}: K_w {r['estimates']['K_w']:.4g} "
+                    f"+- {r['std_errors']['K_w']:.2g} ({row['K_w_error_pct']:+.0f}%), "
+                    f"lambda {r['estimates']['lambda']:.4g} +- {r['std_errors']['lambda']:.2g} "
+                    f"({row['lambda_error_pct']:+.1f}%), red. chi2 {r['reduced_chi2']:.3f}, "
+                    f"{r['iterations']} it, conv {r['converged']}, {r['wall_time']:.0f} s"
+                )
+
+
+if __name__ == "__main__":
+    main()
