@@ -58,21 +58,6 @@ def enable_compilation_cache() -> None:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
-def use_all_cpu_cores() -> None:
-    """One JAX CPU device per core this process may run on, so that the
-    engine shares a batch between all cores (`jaxrail.engine.run_batch`);
-    left alone when JAX_NUM_CPU_DEVICES or XLA_FLAGS set the count, or when
-    JAX has started its backends already (the count is fixed then)."""
-    import jax
-
-    if "JAX_NUM_CPU_DEVICES" in os.environ or "device_count" in os.environ.get("XLA_FLAGS", ""):
-        return
-    try:
-        jax.config.update("jax_num_cpu_devices", len(os.sched_getaffinity(0)))
-    except RuntimeError:
-        pass
-
-
 def print_json(obj) -> None:
     """Exactly one JSON object on stdout; non-finite numbers become null."""
     print(json.dumps(_finite(obj), allow_nan=False))
@@ -93,8 +78,6 @@ def main(argv=None) -> int:
 
     args = build_parser().parse_args(argv)
     enable_compilation_cache()
-    if getattr(args, "all_cores", False):
-        use_all_cpu_cores()
     try:
         return args.run(args) or 0
     except (ConfigError, InputError) as e:

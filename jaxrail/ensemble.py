@@ -58,7 +58,11 @@ from jaxrail.config import Scenario
 from jaxrail.sampling import START_KEYS, Distribution, apply_inputs, check_seed, sample_inputs, validate_inputs
 from jaxrail.simulate import LEAN_NAMES, ResultCode
 
-DEFAULT_CHUNK = 512  # launches per checkpoint (and per engine call, shared by the devices)
+# launches per checkpoint and per engine call (shared by the devices): a call
+# ends on a tail of few busy lanes, which costs less the longer the call
+# (No.04 on 2 cores: calls of 1000 launches 532/s, of 4096 693/s,
+# docs/performance.md); a killed run loses at most one chunk (~6 s there)
+DEFAULT_CHUNK = 4096
 FORMAT_VERSION = 1
 
 # Known per-launch outputs: name -> (unit, long name). Outputs the engine adds

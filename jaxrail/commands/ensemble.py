@@ -68,7 +68,7 @@ def add_ensemble_args(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="keep the scenario's start instead of the default random x0, theta0 (unless --vary draws them)",
     )
-    p.add_argument("--chunk", type=positive_int, help="launches per checkpoint and engine call (default 512)")
+    p.add_argument("--chunk", type=positive_int, help="launches per checkpoint and engine call (default 4096)")
     p.add_argument(
         "--lanes", type=positive_int, help="engine lanes (default: the engine's; changes the speed, no result)"
     )
@@ -82,8 +82,8 @@ def add_ensemble_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--devices",
         type=positive_int,
-        help="use the first N local devices (default: all; on CPU one device per core, unless "
-        "JAX_NUM_CPU_DEVICES=N or XLA_FLAGS=--xla_force_host_platform_device_count=N says otherwise)",
+        help="use the first N local devices (default: all; on CPU, JAX_NUM_CPU_DEVICES=N or XLA_FLAGS="
+        "--xla_force_host_platform_device_count=N splits the cores into N devices)",
     )
     p.add_argument("--scheduler", metavar="ADDRESS", help="run the chunks on a dask.distributed scheduler")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
@@ -102,7 +102,7 @@ def register(sub) -> None:
     p.add_argument("--out", metavar="FILE.nc", help="results file (netCDF); checkpoints in FILE.nc.partial/")
     p.add_argument("--resume", action="store_true", help="continue a killed run of the same configuration")
     p.add_argument("--json", action="store_true", help="print the statistics as one JSON object on stdout")
-    p.set_defaults(run=run, all_cores=True)
+    p.set_defaults(run=run)
 
 
 def parse_thresholds(items) -> dict:
