@@ -14,11 +14,13 @@ per iteration, with diffrax's own pieces:
 - the solver's `step` (Tsit5 by default) on all lanes as one ODE whose state
   is the (lanes, m) array of flat states and whose time is a (lanes, 1)
   column, one time per lane: the Runge-Kutta stages are then contractions
-  over the stage axis of a contiguous buffer, and each lane's numbers are
-  bit-identical to a solve of that launch alone;
-- per lane, the PID controller's `adapt_step_size` with the trigger times as
-  jump times (M2), started as `diffeqsolve` starts it, so a launch takes
-  exactly the steps `simulate` takes;
+  over the stage axis of a contiguous buffer;
+- per lane, the step-size control of `simulate` (`simulate.step_controller`:
+  diffrax's PID controller with the trigger times as jump times, M2, and a
+  step boundary at each crowbar), started as `diffeqsolve` starts it, so a
+  launch takes exactly the steps of `vmap(diffeqsolve)` (batched, XLA
+  rounds the vector field as here; a launch solved alone can part from it
+  at round-off, within solver error);
 - the muzzle y = L_b (M6) located inside the final step on the solver's dense
   interpolant by the Newton root find `simulate` uses.
 
