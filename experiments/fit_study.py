@@ -44,14 +44,7 @@ TRUTHS = {"M9": {}, "perturbed": {"wear": {"K_w": 0.075}, "friction": {"lambda":
 def measurements(s, sigma_i=CURRENT_NOISE, sigma_t=ARRIVAL_NOISE, current=None, arrivals=None):
     current = s.current if current is None else current
     arrivals = s.arrivals if arrivals is None else arrivals
-    return fit.Measurements(
-        jnp.asarray(current.t),
-        jnp.asarray(current.current),
-        jnp.asarray(arrivals.positions),
-        jnp.asarray(arrivals.times),
-        jnp.asarray(sigma_i),
-        jnp.asarray(sigma_t),
-    )
+    return fit.Measurements.from_records(current, arrivals, sigma_i, sigma_t)
 
 
 def log(msg):

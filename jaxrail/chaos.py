@@ -326,6 +326,8 @@ def plot_basin(ds: xr.Dataset, path: str | Path, title: str | None = None) -> Pa
     import matplotlib.pyplot as plt
     from matplotlib.colors import ListedColormap
 
+    from jaxrail.plotting import save_figure
+
     x = ds["x0"].values * 1e3
     t = np.degrees(ds["theta0"].values)
     side = ds["lean_side"].values.astype(float)
@@ -345,8 +347,4 @@ def plot_basin(ds: xr.Dataset, path: str | Path, title: str | None = None) -> Pa
     ax.set_xlabel("x0 [mm]")
     ax.set_title("lean (M11)")
     fig.suptitle(title or ds.attrs.get("title", "basin map"))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=100)

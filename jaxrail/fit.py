@@ -254,6 +254,20 @@ class Measurements(eqx.Module):
     sigma_current: Float[Array, ""]
     sigma_arrival: Float[Array, ""]
 
+    @classmethod
+    def from_records(cls, current, arrivals, sigma_current, sigma_arrival) -> Measurements:
+        """From a current record (`.t` [s], `.current` [A]) and an arrivals
+        record (`.positions` [m], `.times` [s]), as `jaxrail.diagnostics`
+        loads them and `jaxrail.synth` makes them, with the stated noise."""
+        return cls(
+            t_current=jnp.asarray(current.t),
+            current=jnp.asarray(current.current),
+            positions=jnp.asarray(arrivals.positions),
+            arrivals=jnp.asarray(arrivals.times),
+            sigma_current=jnp.asarray(sigma_current),
+            sigma_arrival=jnp.asarray(sigma_arrival),
+        )
+
 
 class Problem(eqx.Module):
     """A least-squares problem: base parameters, data, fitted parameters and priors.
@@ -852,12 +866,12 @@ def standard_error_summary(result: FitResult) -> str:
 def plot_fit(problem: Problem, result: FitResult, path, title: str = ""):
     """Data, fit and residuals: current and its residuals against time, arrival
     times and their residuals against probe position."""
-    from pathlib import Path
-
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from jaxrail.plotting import save_figure
 
     d, pred = problem.data, result.prediction
     t = np.asarray(d.t_current) * 1e3
@@ -893,8 +907,4 @@ def plot_fit(problem: Problem, result: FitResult, path, title: str = ""):
     )
     fig.suptitle(f"{title}  {est}  (reduced chi2 {result.to_dict()['reduced_chi2']:.3f})".strip())
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

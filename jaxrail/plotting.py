@@ -13,6 +13,15 @@ import numpy as np  # noqa: E402
 from jaxrail.simulate import Solution  # noqa: E402
 
 
+def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
+    """Write a figure to path (its folder made if need be) and close it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def plot_launch(solution: Solution, path: str | Path, title: str = "") -> Path:
     """Current; axial position and speed; lateral position x; rotation theta;
     all against time [ms]."""
@@ -42,8 +51,4 @@ def plot_launch(solution: Solution, path: str | Path, title: str = "") -> Path:
         f"peak {float(summ.peak_current) / 1e3:.0f} kA".strip()
     )
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

@@ -25,14 +25,7 @@ TRUTH = ["wear.K_w=0.075", "friction.lambda=0.008"]  # K_w x1.5, lambda x0.8 of 
 
 
 def measurements(current, arrivals, sigma_i=2e3, sigma_t=0.5e-6):
-    return fit.Measurements(
-        jnp.asarray(current.t),
-        jnp.asarray(current.current),
-        jnp.asarray(arrivals.positions),
-        jnp.asarray(arrivals.times),
-        jnp.asarray(sigma_i),
-        jnp.asarray(sigma_t),
-    )
+    return fit.Measurements.from_records(current, arrivals, sigma_i, sigma_t)
 
 
 @pytest.fixture(scope="module")

@@ -24,6 +24,24 @@ def positive_float(text: str) -> float:
     return v
 
 
+def _int_at_least(text: str, low: int, what: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+    if v < low:
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+    return v
+
+
+def positive_int(text: str) -> int:
+    return _int_at_least(text, 1, "a positive integer")
+
+
+def nonneg_int(text: str) -> int:
+    return _int_at_least(text, 0, "a non-negative integer")
+
+
 def add_scenario_args(p: argparse.ArgumentParser, tolerances: bool = True) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument(

@@ -6,7 +6,7 @@ import argparse
 import sys
 import time
 
-from jaxrail.commands._common import add_scenario_args, scenario_from_args
+from jaxrail.commands._common import add_scenario_args, positive_int, scenario_from_args
 
 HELP = """Run N launches with random inputs and report gouging statistics (MODEL.md M11).
 
@@ -30,16 +30,6 @@ lean_right_fraction, lean_left_fraction, lean_none_fraction, mean_steps, rtol,
 atol, seed, computed (launches run by this call), wall_time [s],
 trajectories_per_second (computed / wall_time), devices, out. With --sweep the
 statistics are lists over the points, beside sweep_key and sweep_values."""
-
-
-def positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return v
 
 
 def seed_int(text: str) -> int:

@@ -7,7 +7,7 @@ import argparse
 import math
 import sys
 
-from jaxrail.commands._common import add_scenario_args, positive_float, scenario_from_args
+from jaxrail.commands._common import add_scenario_args, nonneg_int, positive_float, scenario_from_args
 
 HELP = """Fit model parameters to diagnostics by Levenberg-Marquardt through the
 simulation (see docs/fitting.md).
@@ -49,16 +49,6 @@ def _sigma_pair(text: str) -> tuple[float, float]:
     return x, t
 
 
-def _count(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
-    return v
-
-
 def register(sub) -> None:
     p = sub.add_parser(
         "fit",
@@ -77,26 +67,24 @@ def register(sub) -> None:
     p.add_argument("--current-noise", type=positive_float, default=2e3, metavar="A", help="current sigma [A] (2000)")
     p.add_argument("--arrival-noise", type=positive_float, default=0.5e-6, metavar="S", help="arrival sigma [s] (5e-7)")
     p.add_argument("--drift", choices=("offset", "linear", "none"), default="offset", help="raw Rogowski baseline")
-    p.add_argument("--max-steps", type=_count, default=60, metavar="N", help="Levenberg-Marquardt steps (60)")
+    p.add_argument("--max-steps", type=nonneg_int, default=60, metavar="N", help="Levenberg-Marquardt steps (60)")
     p.add_argument(
         "--scan",
-        type=_count,
+        type=nonneg_int,
         default=7,
         metavar="N",
         help="first fit the others at N values of K_w, x1/7.4 to x7.4 (7; 0: one fit from the scenario's values)",
     )
     p.add_argument("--rtol", type=positive_float, default=1e-7, metavar="R", help="solver rtol of the fit (1e-7)")
     p.add_argument("--atol", type=positive_float, default=1e-9, metavar="A", help="solver atol of the fit (1e-9)")
-    p.add_argument("--profile", type=_count, default=0, metavar="N", help="loss profile along K_w at N values")
-    p.add_argument("--refits", type=_count, default=0, metavar="N", help="check the errors by N resampled refits")
+    p.add_argument("--profile", type=nonneg_int, default=0, metavar="N", help="loss profile along K_w at N values")
+    p.add_argument("--refits", type=nonneg_int, default=0, metavar="N", help="check the errors by N resampled refits")
     p.add_argument("--plot", metavar="FIT.png", help="draw data, fit and residuals")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout")
     p.set_defaults(run=run)
 
 
 def run(args) -> int:
-    import jax.numpy as jnp
-
     from jaxrail.cli import print_json
     from jaxrail.diagnostics import load_arrivals, load_current
     from jaxrail.params import DEG
@@ -107,14 +95,7 @@ def run(args) -> int:
 
     from jaxrail import fit
 
-    data = fit.Measurements(
-        t_current=jnp.asarray(current.t),
-        current=jnp.asarray(current.current),
-        positions=jnp.asarray(arrivals.positions),
-        arrivals=jnp.asarray(arrivals.times),
-        sigma_current=jnp.asarray(args.current_noise),
-        sigma_arrival=jnp.asarray(args.arrival_noise),
-    )
+    data = fit.Measurements.from_records(current, arrivals, args.current_noise, args.arrival_noise)
     problem = fit.make_problem(
         scenario,
         data,

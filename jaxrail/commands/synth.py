@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from jaxrail.commands._common import add_scenario_args, positive_float, scenario_from_args
+from jaxrail.commands._common import add_scenario_args, positive_float, positive_int, scenario_from_args
 
 HELP = """Write synthetic diagnostics of one launch, for fits against known truth.
 
@@ -25,16 +25,6 @@ def nonneg_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
     if not v >= 0 or v == float("inf"):
         raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
-    return v
-
-
-def positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
     return v
 
 
