@@ -1,7 +1,7 @@
 """Fits of data made by an independent implementation of MODEL.md (docs/fitting.md,
 "Data from an independent implementation").
 
-    python experiments/fit_independent.py [--truths A,B] [--seeds 0,1] [--ways default,kr1e6,known] [--out DIR]
+    python experiments/fit_independent.py [--truths A,B] [--seeds 0,1] [--ways default,kr1e6,known,kr2e6] [--out DIR]
 
 The data come from benchmarks/baselines/model_numpy.py (NumPy/SciPy, written
 separately from jaxrail) at MODEL.md M9 values, including contact.k_r = 1e6 N/m
@@ -16,12 +16,17 @@ Files are written in jaxrail's formats (current.csv, bdot.csv) under
 DIR/<truth>/seed<k>/, and each is fitted by `jaxrail fit --example 4 --json`
 (run in-process through jaxrail.cli.main, so the compiled code is reused):
 
-- default: `jaxrail fit --example 4 --current .. --bdot ..` (k_r = 2e6, start as nuisance);
-- kr1e6:   the same with `--set contact.k_r=1e6` (the data's k_r);
+- default: `jaxrail fit --example 4 --current .. --bdot ..` (start and k_r as
+  nuisance parameters with priors, k_r's log-normal around 1.41e6 N/m);
+- kr2e6:   `--kr known` (k_r held at jaxrail's 2e6, start as nuisance: the
+  default fit before k_r became a nuisance parameter; rows made before that
+  change were written as "default" and are relabelled "kr2e6" on loading);
+- kr1e6:   `--set contact.k_r=1e6` (k_r held at the data's value);
 - known:   `--set contact.k_r=1e6 --starts known` (k_r and the start as in the data).
 
-Results are appended to DIR/fit_independent.json (atomically) and printed as a
-table on stderr.
+Data files that exist are reused (their generation is deterministic in the
+seed); missing seeds are made. Results are appended to DIR/fit_independent.json
+(atomically) and printed as a table on stderr.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ import contextlib
 import importlib.util
 import io
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -56,6 +62,7 @@ TRUTHS = {
 }
 WAYS = {
     "default": [],
+    "kr2e6": ["--kr", "known"],
     "kr1e6": ["--set", "contact.k_r=1e6"],
     "known": ["--set", "contact.k_r=1e6", "--starts", "known"],
 }
@@ -175,21 +182,30 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     path = out / "fit_independent.json"
     results = json.loads(path.read_text()) if path.exists() else {"data": {}, "fits": []}
+    for f in results["fits"]:
+        if f["way"] == "default" and "kr" not in f:  # made before k_r became a nuisance parameter
+            f.update(way="kr2e6", kr="known (2e6, the default then)")
     seeds = [int(s) for s in args.seeds.split(",")]
     for truth_name in args.truths.split(","):
-        info, files = make_data(truth_name, seeds, out)
-        results["data"][truth_name] = info
+        files = {k: tuple(str(out / truth_name / f"seed{k}" / f) for f in ("current.csv", "bdot.csv")) for k in seeds}
+        missing = [k for k in seeds if not all(Path(f).exists() for f in files[k])]
+        if missing or truth_name not in results["data"]:
+            info, made = make_data(truth_name, missing or seeds, out)
+            results["data"][truth_name] = info
+            files.update(made)
         for seed in seeds:
             for way in args.ways.split(","):
                 r = run_fit(*files[seed], way)
                 row = {"truth_name": truth_name, "seed": seed, "way": way, "command_extra": WAYS[way]}
                 for k in ("estimates", "std_errors", "std_errors_relative", "correlation", "loss", "reduced_chi2",
-                          "iterations", "converged", "wall_time", "profile_intervals"):
+                          "iterations", "converged", "wall_time", "profile_intervals", "nuisance", "kr"):
                     row[k] = r.get(k)
                 for n in ("K_w", "lambda"):
                     truth = TRUTHS[truth_name][n]
                     row[f"{n}_true"] = truth
                     row[f"{n}_error_pct"] = 100 * (r["estimates"][n] / truth - 1)
+                    row[f"{n}_z_log"] = math.log(r["estimates"][n] / truth) / r["std_errors_relative"][n]
+                row["bounds_met"] = abs(row["lambda_error_pct"]) <= 10 and abs(row["K_w_error_pct"]) <= 35
                 results["fits"] = [f for f in results["fits"]
                                    if (f["truth_name"], f["seed"], f["way"]) != (truth_name, seed, way)] + [row]
                 write_csv_atomic(path, json.dumps(results, indent=1) + "\n")
@@ -197,7 +213,8 @@ def main(argv=None):
                     f"{truth_name} seed {seed} {way:8s}: K_w {r['estimates']['K_w']:.4g} "
                     f"+- {r['std_errors']['K_w']:.2g} ({row['K_w_error_pct']:+.0f}%), "
                     f"lambda {r['estimates']['lambda']:.4g} +- {r['std_errors']['lambda']:.2g} "
-                    f"({row['lambda_error_pct']:+.1f}%), red. chi2 {r['reduced_chi2']:.3f}, "
+                    f"({row['lambda_error_pct']:+.1f}%), k_r {r['estimates'].get('k_r', float('nan')):.3g}, "
+                    f"red. chi2 {r['reduced_chi2']:.3f}, "
                     f"{r['iterations']} it, conv {r['converged']}, {r['wall_time']:.0f} s"
                 )
 

@@ -18,6 +18,10 @@ Sections (each appends its results to DIR/fit_study.json, written atomically):
 - profile: the loss profile along K_w against the Laplace quadratic;
 - cost:    wall time of a gradient (reverse, forward) against a forward solve;
 - raw:     the same fit from raw Rogowski and B-dot traces.
+
+All of it is of jaxrail's own synthetic data (k_r = 2e6 N/m), fitted with
+k_r known (`k_r="known"`, the fit's default before k_r became a nuisance
+parameter), as the numbers in docs/fitting.md were made.
 """
 
 from __future__ import annotations
@@ -54,7 +58,7 @@ def log(msg):
 def section_sens(base) -> dict:
     s = synth.synthesize(base, current_noise=0.0, arrival_noise=0.0, n_probes=N_PROBES)
     data = measurements(s)
-    problem = fit.make_problem(base, data, ("K_w", "lambda"), starts="prior")
+    problem = fit.make_problem(base, data, ("K_w", "lambda"), starts="prior", k_r="known")
     J = np.asarray(fit.jacobian(jnp.zeros(4), problem))
     n_i = int(problem.data.current.shape[0])
     Jd = J[: n_i + N_PROBES]  # data rows only (no prior rows)
@@ -120,7 +124,7 @@ def section_sens(base) -> dict:
 def one_fit(base, truth_name, seed, starts):
     truth = base.with_overrides(TRUTHS[truth_name]) if TRUTHS[truth_name] else base
     s = synth.synthesize(truth, current_noise=CURRENT_NOISE, arrival_noise=ARRIVAL_NOISE, n_probes=N_PROBES, seed=seed)
-    problem = fit.make_problem(base, measurements(s), ("K_w", "lambda"), starts=starts)
+    problem = fit.make_problem(base, measurements(s), ("K_w", "lambda"), starts=starts, k_r="known")
     r = fit.fit(problem, progress=False, scan=fit.DEFAULT_SCAN)
     row = {"truth": truth_name, "seed": seed, "starts": starts, **r.to_dict()}
     for n in ("K_w", "lambda"):
@@ -175,7 +179,7 @@ def section_valley(base) -> dict:
     designs = {"default": None, "geometric_from_1cm": np.geomspace(0.01, 2.875, N_PROBES)}
     for label, positions in designs.items():
         s = synth.synthesize(truth, current_noise=0.0, arrival_noise=0.0, n_probes=N_PROBES, positions=positions)
-        problem = fit.make_problem(base, measurements(s), ("K_w", "lambda"), starts="known")
+        problem = fit.make_problem(base, measurements(s), ("K_w", "lambda"), starts="known", k_r="known")
         n_i = int(problem.data.current.shape[0])
         t_true = np.asarray(problem.theta(jnp.array([s.truth["K_w"], s.truth["lambda"]])))
         rows = []
@@ -226,7 +230,7 @@ def section_cost(base) -> dict:
     s = synth.synthesize(base, current_noise=CURRENT_NOISE, arrival_noise=ARRIVAL_NOISE, n_probes=N_PROBES)
     out = {}
     for starts, p in (("known", 2), ("prior", 4)):
-        problem = fit.make_problem(base, measurements(s), ("K_w", "lambda"), starts=starts)
+        problem = fit.make_problem(base, measurements(s), ("K_w", "lambda"), starts=starts, k_r="known")
         theta = jnp.zeros(p)
         t_fwd = timeit(fit.loss_jit, theta, problem)
         t_rev = timeit(fit.value_and_grad, theta, problem)
@@ -257,7 +261,7 @@ def section_raw(base) -> dict:
         ("processed", measurements(s)),
         ("raw", measurements(s, current=current, arrivals=arrivals)),
     ):
-        problem = fit.make_problem(base, data, ("K_w", "lambda"), starts="prior")
+        problem = fit.make_problem(base, data, ("K_w", "lambda"), starts="prior", k_r="known")
         r = fit.fit(problem, progress=False, scan=fit.DEFAULT_SCAN)
         rows[label] = r.to_dict()
     return {

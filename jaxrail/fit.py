@@ -27,8 +27,9 @@ after a scan along K_w (the loss is nearly flat and rough along a K_w-lambda
 valley); standard errors and correlations come from the Gauss-Newton (Laplace)
 approximation at the optimum with a secant Jacobian over +-1 standard error,
 and K_w's profile-likelihood intervals from the scan. See docs/fitting.md for
-the identifiability study behind these defaults (the lateral start as
-nuisance parameters with a prior, the scan, the secant Jacobian).
+the identifiability study behind these defaults (the lateral start and the
+rear contact stiffness k_r as nuisance parameters with priors, the scan, the
+secant Jacobian).
 """
 
 from __future__ import annotations
@@ -57,6 +58,11 @@ N_NEWTON = 8  # Newton steps on the dense solution for each arrival
 DEFAULT_PARAMS = ("K_w", "lambda")
 NUISANCE_STARTS = ("x0", "theta0")
 DEFAULT_START_SIGMA = (0.1e-3, 0.1 * DEG)  # prior sigma of (x0 [m], theta0 [rad])
+NUISANCE_KR = "contact.k_r"  # rear contact stiffness (M4): M9 says 1e6 N/m, jaxrail's default is 2e6
+# log-normal prior of k_r: median [N/m] and sigma of ln k_r. The median is the
+# geometric mean of M9's 1e6 and jaxrail's 2e6 (docs/model_notes.md), the
+# sigma puts each of them exactly 1 sigma away (ln 2 / 2 = 0.347, a factor 1.41)
+DEFAULT_KR_PRIOR = (math.sqrt(2.0) * 1e6, 0.5 * math.log(2.0))
 FIT_RTOL, FIT_ATOL = 1e-7, 1e-9  # solver tolerances of the fit (arrivals to ~1 ns, current to ~0.05 A)
 CURRENT_WINDOW = 0.98  # current samples up to this fraction of the last measured arrival
 DEFAULT_SCAN = tuple(np.linspace(-2.0, 2.0, 7))  # log offsets of K_w for the scan: x0.14 .. x7.4
@@ -274,7 +280,9 @@ class Problem(eqx.Module):
 
     theta (one entry per ref) maps to values by ParamRef; theta = 0 is
     `reference` [SI]. prior_mean / prior_weight: a Gaussian prior
-    ((theta - prior_mean) * prior_weight)^2 / 2 in theta units (weight 0: none).
+    ((theta - prior_mean) * prior_weight)^2 / 2 in theta units (weight 0: none;
+    for a log parameter a log-normal prior of its value). The parameters with
+    a prior are the nuisance parameters (`nuisance`).
     """
 
     params: Params
@@ -292,6 +300,26 @@ class Problem(eqx.Module):
     @property
     def names(self) -> tuple[str, ...]:
         return tuple(r.name for r in self.refs)
+
+    @property
+    def nuisance(self) -> tuple[str, ...]:
+        """Names of the parameters fitted with a prior (the start, k_r)."""
+        return tuple(r.name for r, w in zip(self.refs, np.asarray(self.prior_weight)) if w > 0)
+
+    def prior(self) -> dict:
+        """Each nuisance parameter's prior in SI: {name: {"centre", "sigma"}} for
+        a linear one (Gaussian), {name: {"median", "sigma_log"}} for a log one
+        (log-normal: sigma of the natural log of the value)."""
+        out = {}
+        for j, r in enumerate(self.refs):
+            w = float(self.prior_weight[j])
+            if w > 0:
+                centre = float(self.values(self.prior_mean)[j])
+                if r.log:
+                    out[r.name] = {"median": centre, "sigma_log": 1.0 / w}
+                else:
+                    out[r.name] = {"centre": centre, "sigma": r.scale / w}
+        return out
 
     def values(self, theta) -> Array:
         """SI values of the parameters at theta."""
@@ -379,6 +407,8 @@ def make_problem(
     *,
     starts: str = "prior",
     start_sigma: tuple[float, float] = DEFAULT_START_SIGMA,
+    k_r: str = "prior",
+    k_r_prior: tuple[float, float] = DEFAULT_KR_PRIOR,
     current_window: float = CURRENT_WINDOW,
     rtol: float = FIT_RTOL,
     atol: float = FIT_ATOL,
@@ -390,23 +420,37 @@ def make_problem(
     starts: "prior" (default) adds the lateral start x0, theta0 as nuisance
     parameters with a Gaussian prior centred on the scenario's start, sigma
     `start_sigma` = (x0 [m], theta0 [rad]); "known" holds them at the
-    scenario's values. current_window: only current samples with
-    0 <= t <= current_window * (last measured arrival) enter the loss.
+    scenario's values. k_r: "prior" (default) adds the rear contact stiffness
+    contact.k_r (M4) as a nuisance parameter with a log-normal prior,
+    `k_r_prior` = (median [N/m], sigma of ln k_r), the fit starting at the
+    median (the scenario's k_r is not used); "known" holds it at the
+    scenario's value. A nuisance parameter also named in `params` is fitted
+    once, with its prior; with "known" a named one is fitted without a prior.
+    current_window: only current samples with 0 <= t <= current_window *
+    (last measured arrival) enter the loss.
     """
     if starts not in ("prior", "known"):
         raise FitError(f"starts must be 'prior' or 'known', got {starts!r}")
+    if k_r not in ("prior", "known"):
+        raise FitError(f"k_r must be 'prior' or 'known', got {k_r!r}")
+    kr_median, kr_sigma = (float(v) for v in k_r_prior)
+    if not (kr_median > 0 and kr_sigma > 0 and math.isfinite(kr_median) and math.isfinite(kr_sigma)):
+        raise FitError(f"the k_r prior needs a positive median and sigma, got {k_r_prior!r}")
     names = [n for n in params if n.strip()]
     if not names:
         raise FitError("no parameter to fit")
     refs = [resolve_param(n, scenario.config) for n in names]
+    have = {r.qualified for r in refs}
     if starts == "prior":
-        have = {r.qualified for r in refs}
         refs += [resolve_param(n, scenario.config) for n in NUISANCE_STARTS if f"start.{n}" not in have]
+    if k_r == "prior" and NUISANCE_KR not in have:
+        refs.append(resolve_param(NUISANCE_KR, scenario.config))
     if len({r.qualified for r in refs}) != len(refs):
         raise FitError(f"a parameter is named twice in {', '.join(names)}")
     sigma = dict(zip(NUISANCE_STARTS, start_sigma))
-    nuisance = [starts == "prior" and r.section == "start" and r.key in sigma for r in refs]
-    refs = [dataclasses.replace(r, scale=sigma[r.key]) if n else r for r, n in zip(refs, nuisance)]
+    is_start = [starts == "prior" and r.section == "start" and r.key in sigma for r in refs]
+    is_kr = [k_r == "prior" and r.qualified == NUISANCE_KR for r in refs]
+    refs = [dataclasses.replace(r, scale=sigma[r.key]) if n else r for r, n in zip(refs, is_start)]
     p, s = scenario.params, scenario.start
     L_b = float(p.launcher.L_b)
     pos = np.asarray(data.positions)
@@ -427,13 +471,16 @@ def make_problem(
         sigma_current=jnp.asarray(data.sigma_current, dtype=jnp.float64),
         sigma_arrival=jnp.asarray(data.sigma_arrival, dtype=jnp.float64),
     )
-    weight = [1.0 if n else 0.0 for n in nuisance]
+    # the start's prior: weight 1 in theta units (scale = its sigma); k_r's:
+    # theta = ln(k_r / median), weight 1 / sigma_log
+    weight = [1.0 if a else 1.0 / kr_sigma if b else 0.0 for a, b in zip(is_start, is_kr)]
+    reference = np.where(is_kr, kr_median, current_values(p, s, refs))
     solver = scenario.config["solver"]
     return Problem(
         params=p,
         start=s,
         data=sub,
-        reference=jnp.asarray(current_values(p, s, refs)),
+        reference=jnp.asarray(reference),
         prior_mean=jnp.zeros(len(refs)),
         prior_weight=jnp.asarray(weight),
         refs=tuple(refs),
@@ -503,6 +550,7 @@ class FitResult:
     prediction: Prediction
     masked_current: int
     scan: dict | None = None  # the profile scan and its intervals (fit(scan=...))
+    priors: dict = dataclasses.field(default_factory=dict)  # Problem.prior() of the nuisance parameters
 
     def to_dict(self) -> dict:
         """JSON-ready summary (the `jaxrail fit --json` keys)."""
@@ -517,6 +565,15 @@ class FitResult:
             "chi2": self.chi2,
             "n_data": self.n_data,
             "reduced_chi2": self.chi2 / max(dof, 1),
+            "nuisance": {
+                n: {
+                    "estimate": self.estimates[n],
+                    "std_error": self.std_errors[n],
+                    "std_error_relative": self.std_errors_log[n],
+                    "prior": prior,
+                }
+                for n, prior in self.priors.items()
+            },
             **({"profile_intervals": self.scan["intervals"], "scan": self.scan["points"]} if self.scan else {}),
             "iterations": self.iterations,
             "converged": self.converged,
@@ -676,6 +733,7 @@ def fit(
         prediction=pred,
         masked_current=int(np.sum(~np.isfinite(np.asarray(pred.current)))),
         scan=scanned,
+        priors=problem.prior(),
     )
 
 
@@ -800,9 +858,9 @@ def resampled_refits(
     """Check the Laplace standard errors by refits of resampled data.
 
     Each replicate draws new noise of the stated sizes around the prediction
-    at the estimate; with resample_starts (and nuisance starts in the problem)
-    the true start of the replicate is drawn from the prior too, which is what
-    the posterior standard errors describe. `scan` as in `fit` (use the same
+    at the estimate; with resample_starts (and nuisance parameters in the
+    problem) the replicate's true start and k_r are drawn from their priors
+    too, which is what the posterior standard errors describe. `scan` as in `fit` (use the same
     as the fit being checked: the refits repeat its estimator). Returns per parameter the mean and
     standard deviation of (refit - truth) in fit space and their ratio to the
     Laplace standard error."""

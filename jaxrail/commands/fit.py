@@ -21,12 +21,26 @@ Times count from the first trigger. The loss weighs current residuals by
 By default the lateral start (x0, theta0), which no diagnostic measures, is
 fitted too as a nuisance with a Gaussian prior centred on the scenario's start
 (sigma --start-sigma); --starts known holds it at the scenario's values, which
-understates the uncertainty of K_w when the start is not known. The loss is
-nearly flat along a K_w-lambda valley: the fit first scans K_w (--scan) and
+understates the uncertainty of K_w when the start is not known.
+
+The rear contact stiffness contact.k_r (MODEL.md M4) is in doubt: M9 gives
+1e6 N/m, jaxrail's default is 2e6 (docs/model_notes.md), and a fit at the
+wrong one puts K_w off by a factor ~5. So by default (--kr prior) k_r is a
+nuisance parameter too, with a log-normal prior of median and sigma of ln k_r
+--kr-prior (1.414e6 N/m, 0.347: 1e6 and 2e6 each 1 sigma away); the fit
+starts at the median and ignores the scenario's k_r. --kr known holds k_r at
+the scenario's value; a k_r given by --set contact.k_r=... or in the --config
+file means --kr known unless --kr prior is said. The k_r estimate and its
+standard error are in the JSON's "nuisance" (with x0, theta0 and each prior).
+K_w,lambda,contact.k_r in --params with --kr known fits k_r without a prior.
+
+The loss is nearly flat along a K_w-lambda valley: the fit first scans K_w (--scan) and
 reports the profile-likelihood intervals of K_w beside the Laplace errors.
 
 --json prints one object: estimates, std_errors (SI, Laplace), std_errors_relative,
-correlation, loss (half chi^2 with the prior), chi2, n_data, reduced_chi2,
+correlation (all of every fitted parameter, nuisance ones included), nuisance
+({name: estimate, std_error, std_error_relative, prior}), kr ("prior" or
+"known"), loss (half chi^2 with the priors), chi2, n_data, reduced_chi2,
 profile_intervals (K_w's 68% and 95% profile-likelihood intervals; null where
 the profile stays below the level within the scan), scan, iterations,
 converged, result, wall_time [s], and what the options add (profile, refits)."""
@@ -49,6 +63,29 @@ def _sigma_pair(text: str) -> tuple[float, float]:
     return x, t
 
 
+def _kr_prior(text: str) -> tuple[float, float]:
+    try:
+        median, sigma = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected MEDIAN,SIGMA_LN, e.g. 1.414e6,0.347, got {text!r}") from None
+    if not (median > 0 and sigma > 0 and math.isfinite(median) and math.isfinite(sigma)):
+        raise argparse.ArgumentTypeError(f"median and sigma must be positive, got {text!r}")
+    return median, sigma
+
+
+def kr_mode(args) -> str:
+    """--kr, or where not given: "known" if --set or the --config file gives
+    contact.k_r, else "prior"."""
+    if args.kr is not None:
+        return args.kr
+    from jaxrail.config import parse_override, read_toml
+
+    tables = [parse_override(s) for s in args.set]
+    if args.config is not None:
+        tables.append(read_toml(args.config))
+    return "known" if any("k_r" in t.get("contact", {}) for t in tables) else "prior"
+
+
 def register(sub) -> None:
     p = sub.add_parser(
         "fit",
@@ -63,6 +100,19 @@ def register(sub) -> None:
     p.add_argument("--starts", choices=("prior", "known"), default="prior", help="lateral start: prior (default)/known")
     p.add_argument(
         "--start-sigma", type=_sigma_pair, default=(0.1, 0.1), metavar="X0_MM,THETA0_DEG", help="prior (0.1,0.1)"
+    )
+    p.add_argument(
+        "--kr",
+        choices=("prior", "known"),
+        default=None,
+        help="rear contact stiffness k_r: prior (nuisance; default) or known (default where --set/--config give k_r)",
+    )
+    p.add_argument(
+        "--kr-prior",
+        type=_kr_prior,
+        default=None,
+        metavar="MEDIAN,SIGMA_LN",
+        help="log-normal prior of k_r: median [N/m], sigma of ln k_r (1.414e6,0.347)",
     )
     p.add_argument("--current-noise", type=positive_float, default=2e3, metavar="A", help="current sigma [A] (2000)")
     p.add_argument("--arrival-noise", type=positive_float, default=0.5e-6, metavar="S", help="arrival sigma [s] (5e-7)")
@@ -102,6 +152,8 @@ def run(args) -> int:
         args.params,
         starts=args.starts,
         start_sigma=(args.start_sigma[0] * 1e-3, args.start_sigma[1] * DEG),
+        k_r=kr_mode(args),
+        k_r_prior=fit.DEFAULT_KR_PRIOR if args.kr_prior is None else args.kr_prior,
         rtol=args.rtol,
         atol=args.atol,
     )
@@ -112,6 +164,7 @@ def run(args) -> int:
     out = result.to_dict()
     out.update(
         starts=args.starts,
+        kr=kr_mode(args),
         fitted=list(result.names),
         n_current=int(problem.data.current.shape[0]),
         n_probes=int(problem.data.arrivals.shape[0]),
