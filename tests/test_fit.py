@@ -74,17 +74,19 @@ def test_values_round_trip_and_setting():
     sc = load_scenario(example=4)
     data = fit.Measurements(*(jnp.linspace(0, 1e-3, 20),) * 2, jnp.array([0.2, 0.4]), jnp.array([1e-3, 2e-3]), 1.0, 1.0)
     problem = fit.make_problem(sc, data, ["K_w", "lambda", "circuit.U0"])
-    assert problem.names == ("K_w", "lambda", "U0", "x0", "theta0")
-    theta = jnp.array([0.3, -0.2, 0.01, 0.5, -1.0])
+    assert problem.names == ("K_w", "lambda", "U0", "x0", "theta0", "k_r")
+    theta = jnp.array([0.3, -0.2, 0.01, 0.5, -1.0, 0.7])
     values = problem.values(theta)
     np.testing.assert_allclose(problem.theta(values), theta, rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(values[:3], [0.05 * np.exp(0.3), 0.01 * np.exp(-0.2), 11e3 * np.exp(0.01)])
-    np.testing.assert_allclose(values[3:], [1e-4 + 0.5e-4, np.radians(0.1) - np.radians(0.1)], atol=1e-18)
+    np.testing.assert_allclose(values[3:5], [1e-4 + 0.5e-4, np.radians(0.1) - np.radians(0.1)], atol=1e-18)
+    np.testing.assert_allclose(values[5], np.sqrt(2.0) * 1e6 * np.exp(0.7))  # k_r: theta 0 at the prior's median
     p, s = problem.model(theta)
     assert float(p.wear.K_w) == pytest.approx(float(values[0]))
     assert float(p.friction.lam) == pytest.approx(float(values[1]))
     np.testing.assert_allclose(p.circuit.U0, float(values[2]))
     assert float(s.x0) == pytest.approx(float(values[3]))
+    assert float(p.contact.k_r) == pytest.approx(float(values[5]))
     with pytest.raises(fit.FitError, match="beyond the muzzle"):
         bad = fit.Measurements(data.t_current, data.current, jnp.array([0.2, 3.5]), data.arrivals, 1.0, 1.0)
         fit.make_problem(sc, bad)
@@ -127,7 +129,8 @@ def test_loss_gradient_matches_finite_differences():
     its first motion, about 0.3% here; docs/fitting.md.)"""
     sc = load_scenario(example=4, overrides=SHORT + ["solver.max_steps=100000"])
     s = synth.synthesize(sc, current_noise=0.0, arrival_noise=0.0, n_probes=4, dt=5e-6)
-    problem = fit.make_problem(sc, measurements(s.current, s.arrivals), starts="known", rtol=1e-11, atol=1e-13)
+    data = measurements(s.current, s.arrivals)
+    problem = fit.make_problem(sc, data, starts="known", k_r="known", rtol=1e-11, atol=1e-13)
     theta = jnp.array([0.3, -0.2])
     _, g_rev = fit.value_and_grad(theta, problem)
     g_fwd = fit.jacobian(theta, problem).T @ fit.residuals(theta, problem)
@@ -153,7 +156,10 @@ def test_noise_free_data_give_back_the_truth(files):
     s = synth.synthesize(truth, current_noise=0.0, arrival_noise=0.0, n_probes=6, seed=3)
     noisy = load_current(files / "current.csv")
     np.testing.assert_allclose(s.current.t, noisy.t, rtol=1e-11)  # same shapes: one compiled fit
-    problem = fit.make_problem(load_scenario(example=4, overrides=SHORT), measurements(s.current, s.arrivals))
+    # k_r known: the data's k_r is the scenario's (a k_r prior would pull it, and K_w, off the noise-free truth)
+    problem = fit.make_problem(
+        load_scenario(example=4, overrides=SHORT), measurements(s.current, s.arrivals), k_r="known"
+    )
     r = fit.fit(problem, progress=False, scan=None)  # one Levenberg-Marquardt fit from the scenario's values
     assert r.converged
     assert r.chi2 < 1e-3 * r.n_data
@@ -164,13 +170,19 @@ def test_noise_free_data_give_back_the_truth(files):
 
 @pytest.fixture(scope="module")
 def cli_fit(files, tmp_path_factory):
-    """`jaxrail fit --json --plot` on the synthetic files: (stdout, plot path)."""
+    """`jaxrail fit --kr known --json --plot` on the synthetic files: (stdout, plot path).
+
+    k_r known: the files' k_r is the scenario's (2e6, `jaxrail synth`), and the
+    0.5 m barrel carries almost no information on k_r (with the default k_r
+    prior its standard error is the prior's to 2e-6, and the fit ends near
+    the prior's median), so the default fit here would only be the fit at
+    another k_r. The k_r nuisance is checked in test_cli_k_r_nuisance_and_held."""
     import contextlib
     import io
 
     plot = tmp_path_factory.mktemp("fit") / "fit.png"
     args = ["fit", "--example", "4", "--current", str(files / "current.csv"), "--bdot", str(files / "bdot.csv")]
-    args += ["--set", SHORT[0], "--json", "--plot", str(plot), "--scan", "3"]
+    args += ["--set", SHORT[0], "--json", "--plot", str(plot), "--scan", "3", "--kr", "known"]
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
         assert cli.main(args) == 0
@@ -184,6 +196,9 @@ def test_cli_fit_json_profile_and_plot(cli_fit):
         assert key in result
     assert set(result["estimates"]) == {"K_w", "lambda", "x0", "theta0"}
     assert result["converged"] is True and result["iterations"] > 0 and result["wall_time"] > 0
+    assert result["kr"] == "known" and result["k_r_held"] == 2e6 and set(result["nuisance"]) == {"x0", "theta0"}
+    assert result["nuisance"]["x0"]["prior"] == {"centre": pytest.approx(1e-4), "sigma": pytest.approx(1e-4)}
+    assert result["nuisance"]["x0"]["estimate"] == result["estimates"]["x0"]
     for n in ("K_w", "lambda"):
         assert result["std_errors"][n] > 0
     c = result["correlation"]
@@ -205,8 +220,9 @@ def test_cli_fit_json_profile_and_plot(cli_fit):
 @pytest.mark.xfail(
     strict=True,
     reason="known limitation (docs/fitting.md): along the K_w-lambda valley the Laplace standard error of lambda "
-    "is not a calibrated 3-sigma bound; on this file the fit slides to K_w 0.0068 (truth 0.075) and lambda is "
-    "3.05 se off (2.84 before the crowbar-step solver change); four other noise seeds give |z| < 0.25",
+    "is not a calibrated 3-sigma bound; on this file (k_r known) the fit slides to K_w 0.0068 (truth 0.075) and "
+    "lambda is 3.05 se off (2.84 before the crowbar-step solver change); four other noise seeds give |z| < 0.25. "
+    "The default fit (k_r prior) ends at K_w 0.0070, lambda +39% and 2.98 se off: inside 3 by a hair, no better",
 )
 def test_cli_fit_estimates_within_three_standard_errors(cli_fit, files):
     result = json.loads(cli_fit[0])
@@ -214,6 +230,57 @@ def test_cli_fit_estimates_within_three_standard_errors(cli_fit, files):
     for n in ("K_w", "lambda"):
         z = np.log(result["estimates"][n] / truth[n]) / result["std_errors_relative"][n]
         assert abs(z) < 3, (n, result["estimates"][n], truth[n], z)
+
+
+def _cli_json(args):
+    import contextlib
+    import io
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert cli.main(args) == 0
+    return json.loads(out.getvalue())
+
+
+def test_cli_k_r_nuisance_and_held(files, tmp_path):
+    """By default k_r is a nuisance parameter (estimate, standard error and
+    prior in `nuisance`); it is held, not fitted, with --kr known or with a
+    k_r of --set or --config, and --kr prior keeps it a nuisance over a --set
+    value. Short fits (no scan, 2 steps): only what is fitted is checked here."""
+    from jaxrail.commands.fit import _kr_prior, kr_mode
+
+    base = ["fit", "--example", "4", "--current", str(files / "current.csv"), "--bdot", str(files / "bdot.csv")]
+    base += ["--set", SHORT[0], "--json", "--scan", "0", "--max-steps", "2"]
+    held = _cli_json(base + ["--set", "contact.k_r=1e6"])
+    assert held["kr"] == "known" and held["k_r_held"] == 1e6
+    assert "k_r" not in held["estimates"] and set(held["nuisance"]) == {"x0", "theta0"}
+    default = _cli_json(base)
+    assert default["kr"] == "prior" and "k_r_held" not in default
+    assert set(default["estimates"]) == {"K_w", "lambda", "x0", "theta0", "k_r"}
+    assert set(default["nuisance"]) == {"x0", "theta0", "k_r"} and set(default["correlation"]["K_w"]) >= {"k_r"}
+    kr = default["nuisance"]["k_r"]
+    assert kr["estimate"] == default["estimates"]["k_r"] and kr["std_error"] == default["std_errors"]["k_r"] > 0
+    assert kr["prior"] == {"median": pytest.approx(np.sqrt(2.0) * 1e6), "sigma_log": pytest.approx(np.log(2.0) / 2)}
+    assert 0 < kr["std_error_relative"] <= np.log(2.0) / 2 * (1 + 1e-9)  # the data can only narrow the prior
+
+    class Args:
+        kr, set, config = None, [], None
+
+    a = Args()
+    assert kr_mode(a) == "prior"
+    a.set = ["wear.K_w=0.07", "contact.k_r = 1.5e6"]
+    assert kr_mode(a) == "known"
+    cfg = tmp_path / "s.toml"
+    cfg.write_text("[contact]\nk_r = 1.2e6\n")
+    a.set, a.config = [], str(cfg)
+    assert kr_mode(a) == "known"
+    a.kr = "prior"
+    assert kr_mode(a) == "prior"
+    a.kr, a.config = "known", None
+    assert kr_mode(a) == "known"
+    assert _kr_prior("1e6,0.5") == (1e6, 0.5)
+    with pytest.raises(SystemExit):
+        cli.main(base + ["--kr-prior", "1e6,-1"])
 
 
 def test_profile_interval_of_a_parabola():
@@ -226,12 +293,25 @@ def test_profile_interval_of_a_parabola():
 def test_known_starts_are_held():
     sc = load_scenario(example=4, overrides=SHORT)
     data = fit.Measurements(*(jnp.linspace(0, 1e-3, 20),) * 2, jnp.array([0.2, 0.4]), jnp.array([1e-3, 2e-3]), 1.0, 1.0)
-    problem = fit.make_problem(sc, data, starts="known")
-    assert problem.names == ("K_w", "lambda")
+    problem = fit.make_problem(sc, data, starts="known", k_r="known")
+    assert problem.names == ("K_w", "lambda") and problem.nuisance == ()
     assert float(problem.start.x0) == pytest.approx(1e-4)
-    both = fit.make_problem(sc, data, ["K_w", "x0"])  # x0 named: fitted once, with its prior
+    assert float(problem.params.contact.k_r) == pytest.approx(2e6)  # the scenario's
+    both = fit.make_problem(sc, data, ["K_w", "x0"], k_r="known")  # x0 named: fitted once, with its prior
     assert both.names == ("K_w", "x0", "theta0")
     np.testing.assert_array_equal(both.prior_weight, [0.0, 1.0, 1.0])
+    # k_r: a nuisance parameter with a log-normal prior by default; named, fitted once with it
+    kr = fit.make_problem(sc, data, ["K_w", "contact.k_r"], starts="known", k_r_prior=(1e6, 0.5))
+    assert kr.names == ("K_w", "k_r") and kr.nuisance == ("k_r",)
+    np.testing.assert_allclose(kr.reference, [0.05, 1e6])
+    np.testing.assert_allclose(kr.prior_weight, [0.0, 2.0])
+    assert kr.prior() == {"k_r": {"median": pytest.approx(1e6), "sigma_log": pytest.approx(0.5)}}
+    free = fit.make_problem(sc, data, ["K_w", "contact.k_r"], starts="known", k_r="known")  # named, no prior
+    assert free.names == ("K_w", "k_r") and free.nuisance == () and float(free.reference[1]) == pytest.approx(2e6)
+    with pytest.raises(fit.FitError, match="k_r must be"):
+        fit.make_problem(sc, data, k_r="fixed")
+    with pytest.raises(fit.FitError, match="positive median"):
+        fit.make_problem(sc, data, k_r_prior=(1e6, 0.0))
 
 
 # --------------------------------------------------------------------------
@@ -249,7 +329,8 @@ def test_recovery_full_barrel_perturbed_truth():
     base = load_scenario(example=4)
     truth = base.with_overrides({"wear": {"K_w": 0.075}, "friction": {"lambda": 0.008}})
     s = synth.synthesize(truth, n_probes=12, seed=1)
-    r = fit.fit(fit.make_problem(base, measurements(s.current, s.arrivals)), progress=False)
+    # k_r known: jaxrail's own data, k_r as in the scenario (as these numbers were measured, docs/fitting.md)
+    r = fit.fit(fit.make_problem(base, measurements(s.current, s.arrivals), k_r="known"), progress=False)
     assert r.converged
     iv = r.scan["intervals"]["K_w"]["95"]
     assert (iv["low"] is None or iv["low"] < 0.075) and (iv["high"] is None or 0.075 < iv["high"])
@@ -261,7 +342,7 @@ def test_recovery_full_barrel_perturbed_truth():
 def test_laplace_errors_match_refits_and_profile(files):
     base = load_scenario(example=4, overrides=SHORT)
     problem = fit.make_problem(
-        base, measurements(load_current(files / "current.csv"), load_arrivals(files / "bdot.csv"))
+        base, measurements(load_current(files / "current.csv"), load_arrivals(files / "bdot.csv")), k_r="known"
     )
     r = fit.fit(problem, progress=False, scan=None)
     check = fit.resampled_refits(problem, r, n=16, seed=7, resample_starts=True)

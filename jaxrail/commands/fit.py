@@ -40,10 +40,11 @@ reports the profile-likelihood intervals of K_w beside the Laplace errors.
 --json prints one object: estimates, std_errors (SI, Laplace), std_errors_relative,
 correlation (all of every fitted parameter, nuisance ones included), nuisance
 ({name: estimate, std_error, std_error_relative, prior}), kr ("prior" or
-"known"), loss (half chi^2 with the priors), chi2, n_data, reduced_chi2,
-profile_intervals (K_w's 68% and 95% profile-likelihood intervals; null where
-the profile stays below the level within the scan), scan, iterations,
-converged, result, wall_time [s], and what the options add (profile, refits)."""
+"known"; with k_r not fitted, k_r_held [N/m]: the value used), loss (half
+chi^2 with the priors), chi2, n_data, reduced_chi2, profile_intervals (K_w's
+68% and 95% profile-likelihood intervals; null where the profile stays below
+the level within the scan), scan, iterations, converged, result, wall_time
+[s], and what the options add (profile, refits)."""
 
 
 def _names(text: str) -> list[str]:
@@ -165,6 +166,7 @@ def run(args) -> int:
     out.update(
         starts=args.starts,
         kr=kr_mode(args),
+        **({"k_r_held": float(problem.params.contact.k_r)} if "k_r" not in result.names else {}),
         fitted=list(result.names),
         n_current=int(problem.data.current.shape[0]),
         n_probes=int(problem.data.arrivals.shape[0]),
