@@ -2,6 +2,7 @@
 "Data from an independent implementation").
 
     python experiments/fit_independent.py [--truths A,B] [--seeds 0,1] [--ways default,kr1e6,known,kr2e6] [--out DIR]
+    python experiments/fit_independent.py --table [--ways default,kr1e6]   # the stored fits as a markdown table
 
 The data come from benchmarks/baselines/model_numpy.py (NumPy/SciPy, written
 separately from jaxrail) at MODEL.md M9 values, including contact.k_r = 1e6 N/m
@@ -171,12 +172,44 @@ def run_fit(current: str, bdot: str, way: str) -> dict:
     return json.loads(buf.getvalue())
 
 
+def _g(x, digits=4):
+    return "-" if x is None else f"{x:.{digits}g}"
+
+
+def table(results: dict, ways) -> str:
+    """The fits of `ways` as a markdown table (docs/fitting.md): estimates +-
+    standard errors and errors, z = log(estimate / truth) / se(log), whether
+    both truths lie within 2 se, K_w's 68% profile interval, the bounds."""
+    head = ("| truth (K_w, lambda) | seed | way | K_w est +- se (error) | lambda est +- se (error) "
+            "| k_r est +- se [N/m] | z K_w, lambda | truth within 2 se | K_w 68% profile | red. chi2 | bounds met | steps | wall [s] |")
+    lines = [head, "|" + "---|" * 13]
+    order = {w: k for k, w in enumerate(ways)}
+    rows = sorted((f for f in results["fits"] if f["way"] in order),
+                  key=lambda f: (f["seed"], -f["K_w_true"], order[f["way"]]))
+    for f in rows:
+        est, se = f["estimates"], f["std_errors"]
+        z = [math.log(est[n] / f[f"{n}_true"]) / f["std_errors_relative"][n] for n in ("K_w", "lambda")]
+        iv = (f.get("profile_intervals") or {}).get("K_w", {}).get("68", {})
+        kr = f"{est['k_r']:.3g} +- {se['k_r']:.2g}" if "k_r" in est else "held"
+        lines.append(
+            f"| {f['K_w_true']:g}, {f['lambda_true']:g} | {f['seed']} | {f['way']} "
+            f"| {est['K_w']:.4g} +- {se['K_w']:.2g} ({f['K_w_error_pct']:+.0f}%) "
+            f"| {est['lambda']:.4g} +- {se['lambda']:.2g} ({f['lambda_error_pct']:+.1f}%) | {kr} "
+            f"| {z[0]:+.2f}, {z[1]:+.2f} | {'yes' if max(map(abs, z)) < 2 else 'no'} "
+            f"| [{_g(iv.get('low'), 3)}, {_g(iv.get('high'), 3)}] | {f['reduced_chi2']:.3f} "
+            f"| {'yes' if abs(f['lambda_error_pct']) <= 10 and abs(f['K_w_error_pct']) <= 35 else 'no'} "
+            f"| {f['iterations']} | {f['wall_time']:.0f} |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--truths", default=",".join(TRUTHS))
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--ways", default=",".join(WAYS))
     ap.add_argument("--out", default="out/fit_independent")
+    ap.add_argument("--table", action="store_true", help="print the stored fits of --ways as a table, fit none")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -185,6 +218,9 @@ def main(argv=None):
     for f in results["fits"]:
         if f["way"] == "default" and "kr" not in f:  # made before k_r became a nuisance parameter
             f.update(way="kr2e6", kr="known (2e6, the default then)")
+    if args.table:
+        print(table(results, args.ways.split(",")))
+        return
     seeds = [int(s) for s in args.seeds.split(",")]
     for truth_name in args.truths.split(","):
         files = {k: tuple(str(out / truth_name / f"seed{k}" / f) for f in ("current.csv", "bdot.csv")) for k in seeds}
