@@ -181,7 +181,8 @@ def table(results: dict, ways) -> str:
     standard errors and errors, z = log(estimate / truth) / se(log), whether
     both truths lie within 2 se, K_w's 68% profile interval, the bounds."""
     head = ("| truth (K_w, lambda) | seed | way | K_w est +- se (error) | lambda est +- se (error) "
-            "| k_r est +- se [N/m] | z K_w, lambda | truth within 2 se | K_w 68% profile | red. chi2 | bounds met | steps | wall [s] |")
+            "| k_r est +- se [N/m] | z K_w, lambda | truth within 2 se | K_w 68% profile | red. chi2 | bounds met "
+            "| steps | wall [s] |")
     lines = [head, "|" + "---|" * 13]
     order = {w: k for k, w in enumerate(ways)}
     rows = sorted((f for f in results["fits"] if f["way"] in order),
