@@ -179,11 +179,12 @@ def _g(x, digits=4):
 def table(results: dict, ways) -> str:
     """The fits of `ways` as a markdown table (docs/fitting.md): estimates +-
     standard errors and errors, z = log(estimate / truth) / se(log), whether
-    both truths lie within 2 se, K_w's 68% profile interval, the bounds."""
+    both truths lie within 2 se, K_w's 68% profile interval, the loss (half
+    chi^2 with the priors), the bounds."""
     head = ("| truth (K_w, lambda) | seed | way | K_w est +- se (error) | lambda est +- se (error) "
-            "| k_r est +- se [N/m] | z K_w, lambda | truth within 2 se | K_w 68% profile | red. chi2 | bounds met "
-            "| steps | wall [s] |")
-    lines = [head, "|" + "---|" * 13]
+            "| k_r est +- se [N/m] | z K_w, lambda | truth within 2 se | K_w 68% profile | loss | red. chi2 "
+            "| bounds met | steps | wall [s] |")
+    lines = [head, "|" + "---|" * 14]
     order = {w: k for k, w in enumerate(ways)}
     rows = sorted((f for f in results["fits"] if f["way"] in order),
                   key=lambda f: (f["seed"], -f["K_w_true"], order[f["way"]]))
@@ -197,7 +198,7 @@ def table(results: dict, ways) -> str:
             f"| {est['K_w']:.4g} +- {se['K_w']:.2g} ({f['K_w_error_pct']:+.0f}%) "
             f"| {est['lambda']:.4g} +- {se['lambda']:.2g} ({f['lambda_error_pct']:+.1f}%) | {kr} "
             f"| {z[0]:+.2f}, {z[1]:+.2f} | {'yes' if max(map(abs, z)) < 2 else 'no'} "
-            f"| [{_g(iv.get('low'), 3)}, {_g(iv.get('high'), 3)}] | {f['reduced_chi2']:.3f} "
+            f"| [{_g(iv.get('low'), 3)}, {_g(iv.get('high'), 3)}] | {f['loss']:.2f} | {f['reduced_chi2']:.3f} "
             f"| {'yes' if abs(f['lambda_error_pct']) <= 10 and abs(f['K_w_error_pct']) <= 35 else 'no'} "
             f"| {f['iterations']} | {f['wall_time']:.0f} |"
         )
