@@ -11,7 +11,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from jaxrail import contact, friction, propulsion, rails, wear
+from jaxrail import contact, fastmath, friction, propulsion, rails, wear
 from jaxrail.circuit import circuit_rates, load_resistance
 from jaxrail.params import Params
 from jaxrail.state import MECH, N_ENERGY, n_states
@@ -47,7 +47,7 @@ def forces(t, z: Float[Array, " n"], params: Params) -> dict:
     at_rest = (y <= 0.0) & (v_y <= 0.0)
     Delta_f = jnp.where(at_rest, params.contact.Delta_f, 0.0)
     Delta_r = jnp.where(at_rest, params.contact.Delta_r, 0.0)
-    sin_theta = jnp.sin(theta)
+    sin_theta = fastmath.sin(theta)
     deltas = contact.compressions(x, sin_theta, eta_f, eta_r, g_front, g_rear, W_1, W_2, Delta_f, Delta_r)
     N1, N2, N3, N4 = contact.normal_forces(deltas, N_P, params.contact)
     N_total = (N1 + N2) + (N3 + N4)

@@ -83,9 +83,14 @@ def _lane_term() -> diffrax.ODETerm:
     return diffrax.ODETerm(vector_field)
 
 
+def _per_lane(fn, **kwargs):
+    """vmap over lanes, the last axis of every leaf in and out."""
+    return jax.vmap(fn, in_axes=-1, out_axes=-1, **kwargs)
+
+
 def _wide_vector_field(t, z, params):
-    """All lanes at once: t (lanes, 1) [s], z (lanes, m), params batched."""
-    return jax.vmap(vector_field)(t[:, 0], z, params)
+    """All lanes at once: t (1, lanes) [s], z (m, lanes), params with lanes last."""
+    return _per_lane(vector_field)(t[0], z, params)
 
 
 def _rms_norm(x):
@@ -310,8 +315,8 @@ def _first(mask, k: int):
 
 
 def _where_lanes(mask, a, b):
-    """Per-lane select between two batched pytrees."""
-    return jax.tree_util.tree_map(lambda x, y: jnp.where(jnp.reshape(mask, (-1,) + (1,) * (x.ndim - 1)), x, y), a, b)
+    """Per-lane select between two pytrees with lanes last."""
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(mask, x, y), a, b)
 
 
 def _solve(
@@ -340,9 +345,10 @@ def _solve(
     opts = dict(solver=solver, rtol=rtol, atol=atol, t_max=t_max, thresholds=thresholds)
 
     take = lambda tree, i: jax.tree_util.tree_map(lambda x: x[i], tree)  # noqa: E731
+    lane_at = lambda tree, i: jax.tree_util.tree_map(lambda x: x[..., i], tree)  # noqa: E731
     inputs = _Packing(take((params, starts), 0))
     batch_rows = inputs.pack((params, starts))  # (n, P): one gather per refill
-    start_lanes = jax.vmap(lambda s, p, st: _start_lane(s, p, st, **opts))
+    start_lanes = jax.vmap(lambda s, p, st: _start_lane(s, p, st, **opts), out_axes=-1)
 
     def start_rows(slot, rows):
         return start_lanes(slot, *inputs.unpack(rows))
@@ -355,30 +361,30 @@ def _solve(
     fsal_solver = (
         jax.eval_shape(
             lambda: solver.init(
-                wide_term, lanes0["tprev"][:, None], lanes0["tnext"][:, None], lanes0["z"], lanes0["params"]
+                wide_term, lanes0["tprev"][None], lanes0["tnext"][None], lanes0["z"], lanes0["params"]
             )
         )
         is not None
     )
     summary_struct, onset_struct = jax.eval_shape(
-        lambda: _summarise(take(lanes0, 0), jnp.int32(0), jnp.float64(0), lanes0["z"][0])
+        lambda: _summarise(lane_at(lanes0, 0), jnp.int32(0), jnp.float64(0), lanes0["z"][:, 0])
     )
     result_struct = (summary_struct, onset_struct, jnp.int32(0), jnp.int32(0))
     results = _Packing(jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), result_struct))
     out0 = jnp.zeros((n, results.width))
-    adapt = jax.vmap(lambda *a: _adapt(*a, rtol=rtol, atol=atol, t_max=t_max, t1_clip_floor=t1_clip_floor, order=order))
-    exit_point = jax.vmap(lambda *a: _exit_point(solver, *a), in_axes=(0, 0, 0, 0, 0, 0, 1))
-    track = jax.vmap(_track)
-    monitor_update = jax.vmap(lambda m, t, z, dz, p: gouging.monitor_update(m, t, z, dz, p, thresholds))
-    summarise = jax.vmap(_summarise)
+    adapt = _per_lane(lambda *a: _adapt(*a, rtol=rtol, atol=atol, t_max=t_max, t1_clip_floor=t1_clip_floor, order=order))
+    exit_point = _per_lane(lambda *a: _exit_point(solver, *a))
+    track = _per_lane(_track)
+    monitor_update = _per_lane(lambda m, t, z, dz, p: gouging.monitor_update(m, t, z, dz, p, thresholds))
+    summarise = jax.vmap(_summarise, in_axes=-1)  # results come out lanes first, a row each
 
     def body(carry):
         lane, out, next_slot = carry
         params_ = lane["params"]
         z1, y_error, dense, solver_state, solver_result = solver.step(
             wide_term,
-            lane["tprev"][:, None],
-            lane["tnext"][:, None],
+            lane["tprev"][None],
+            lane["tnext"][None],
             lane["z"],
             params_,
             (lane["first_step"], lane["fsal"]) if fsal_solver else None,
@@ -390,7 +396,7 @@ def _solve(
         ok = ok & (solver_result == diffrax.RESULTS.successful)
         crossed = crossed & (lane["slot"] < n)  # idle lanes neither exit nor take an exit slot
         # the rate at the step's end: the solver's FSAL stage (Tsit5, Dopri5) or one more evaluation
-        fsal = solver_state[1] if fsal_solver else _wide_vector_field(lane["tnext"][:, None], z1, params_)
+        fsal = solver_state[1] if fsal_solver else _wide_vector_field(lane["tnext"][None], z1, params_)
 
         # The muzzle inside the step of the (at most GROUP) lanes that crossed,
         # gathered so that the root find runs on a few lanes only; a lane
@@ -398,16 +404,17 @@ def _solve(
         # bit for bit, in the next iteration.
         def locate_exits():
             at, valid = _first(crossed, GROUP)
-            g = lambda x: x[at]  # noqa: E731
-            exit_args = (take(params_, at), valid, g(lane["tprev"]), g(lane["tnext"]), g(dense["y0"]), g(dense["y1"]))
+            g = lambda x: x[..., at]  # noqa: E731
+            exit_args = (lane_at(params_, at), valid, g(lane["tprev"]), g(lane["tnext"]), g(dense["y0"]), g(dense["y1"]))
             # the barriers keep XLA from fusing the gathers into the root find,
             # so that it compiles to the same code whatever the lane count
-            exit_args = jax.lax.optimization_barrier((*exit_args, dense["k"][:, at]))
+            exit_args = jax.lax.optimization_barrier((*exit_args, g(dense["k"])))
             ext = jax.lax.optimization_barrier(exit_point(*exit_args))
             put_at = jnp.where(valid, at, n_lanes)
             handled = jnp.zeros_like(crossed).at[put_at].set(True, mode="drop")
             points = tuple(
-                base.at[put_at].set(e, mode="drop") for base, e in zip((lane["tnext"], z1, fsal), ext[:3], strict=True)
+                base.at[..., put_at].set(e, mode="drop")
+                for base, e in zip((lane["tnext"], z1, fsal), ext[:3], strict=True)
             )
             found = jnp.ones_like(crossed).at[put_at].set(ext[3], mode="drop")
             return handled, points, found
@@ -421,7 +428,7 @@ def _solve(
         keep = keep & ~redo
 
         h = lane["tnext"] - lane["tprev"]
-        m0_z = dense["k"][0] / h[:, None]  # rate at the step's start (after a jump: the new one)
+        m0_z = dense["k"][0] / h  # rate at the step's start (after a jump: the new one)
         peak_current, max_abs_x, max_abs_theta = track(lane, keep, t_pt, z_pt, dz_pt, m0_z)
         monitor = monitor_update(lane["monitor"], t_pt, z_pt, dz_pt, params_)
         keep_ = lambda new, old: _where_lanes(keep, new, old)  # noqa: E731
@@ -444,7 +451,7 @@ def _solve(
         )
 
         # outcome of each lane
-        finite = jnp.all(jnp.isfinite(new["z"]), axis=1) & (jnp.all(jnp.isfinite(dz_pt), axis=1) | ~keep)
+        finite = jnp.all(jnp.isfinite(new["z"]), axis=0) & (jnp.all(jnp.isfinite(dz_pt), axis=0) | ~keep)
         failed = (~ok | ~finite | ~lane["sound"] | (crossed & ~found)) & ~redo
         num_steps = new["num_accepted"] + new["num_rejected"]
         code = jnp.where(
@@ -478,7 +485,7 @@ def _solve(
             new_slot = jnp.where(fill, next_slot + jnp.cumsum(idle) - 1, n).astype(jnp.int32)
             fresh = start_rows(new_slot, batch_rows[jnp.where(fill, new_slot, 0)])
             put = jnp.where(fill, at, n_lanes)
-            new = jax.tree_util.tree_map(lambda x, f: x.at[put].set(f, mode="drop"), new, fresh)
+            new = jax.tree_util.tree_map(lambda x, f: x.at[..., put].set(f, mode="drop"), new, fresh)
             return new, (next_slot + jnp.sum(fill)).astype(jnp.int32)
 
         new, next_slot = jax.lax.cond(

@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from jaxrail import contact, rails
+from jaxrail import contact, fastmath, rails
 from jaxrail.params import Params
 from jaxrail.state import index
 
@@ -99,7 +99,7 @@ def front_gaps(z: Float[Array, " m"], params: Params) -> Float[Array, " 2"]:
     g_front = rails.inward_displacement(y + arm.eta_f, params.hump, params.taper, lau)
     g_rear = (0.0, 0.0)
     d1, d2, _, _ = contact.compressions(
-        x, jnp.sin(theta), arm.eta_f, arm.eta_r, g_front, g_rear, at("W_1"), at("W_2"), Delta_f, 0.0
+        x, fastmath.sin(theta), arm.eta_f, arm.eta_r, g_front, g_rear, at("W_1"), at("W_2"), Delta_f, 0.0
     )
     return jnp.stack([d1, d2])
 

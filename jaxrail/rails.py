@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from jaxrail import fastmath
 from jaxrail.params import Hump, Launcher, Taper
 
 
@@ -11,7 +12,7 @@ def hump_profile(Y, hump: Hump):
     """x_R(Y) = A_h sin(pi (Y - y_h)/tau) on y_h <= Y <= y_h + tau, else 0 [m] (M8)."""
     s = (Y - hump.y_h) / hump.tau
     inside = (s >= 0.0) & (s <= 1.0)
-    return jnp.where(inside, hump.A_h * jnp.sin(jnp.pi * jnp.clip(s, 0.0, 1.0)), 0.0)
+    return jnp.where(inside, hump.A_h * fastmath.sin(jnp.pi * jnp.clip(s, 0.0, 1.0)), 0.0)
 
 
 def taper_profile(Y, taper: Taper, launcher: Launcher):

@@ -173,15 +173,74 @@ class CrowbarSteps(diffrax.AbstractAdaptiveStepSizeController):
         return keep, next_t0, next_t1, made_jump, controller_state, result
 
 
-def step_controller(rtol, atol, params: Params, norm=None) -> CrowbarSteps:
+class HoldAfterRejection(diffrax.AbstractAdaptiveStepSizeController):
+    """Step-size control that does not lengthen the step right after a
+    rejection: the first step accepted after a rejected one is followed by a
+    step no longer than itself (Hairer, Norsett and Wanner, Solving ODEs I,
+    section II.4, as in their DOPRI5). Wraps diffrax's controller (`inner`).
+
+    Without it diffrax's controller lengthens the step after every accepted
+    one, and across the kinks of the contact forces (M4: a contact opens or
+    closes every lateral oscillation, tens of times per launch) it rejects
+    about as many steps as it accepts (docs/performance.md).
+    """
+
+    inner: diffrax.AbstractAdaptiveStepSizeController
+
+    @property
+    def rtol(self):
+        return self.inner.rtol
+
+    @property
+    def atol(self):
+        return self.inner.atol
+
+    @property
+    def norm(self):
+        return self.inner.norm
+
+    def wrap(self, direction):
+        return eqx.tree_at(lambda s: s.inner, self, self.inner.wrap(direction))
+
+    def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
+        t, state = self.inner.init(terms, t0, t1, y0, dt0, args, func, error_order)
+        return t, (state, jnp.asarray(False))
+
+    def adapt_step_size(self, t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state):
+        state, rejected = controller_state
+        keep, next_t0, next_t1, made_jump, state, result = self.inner.adapt_step_size(
+            t0, t1, y0, y1_candidate, args, y_error, error_order, state
+        )
+        held = jnp.minimum(next_t1, next_t0 + jax.lax.stop_gradient(t1 - t0))
+        next_t1 = jnp.where(keep & rejected, held, next_t1)
+        return keep, next_t0, next_t1, made_jump, (state, ~keep), result
+
+
+# PI step control for an error estimate of order 5 (Tsit5, Dopri5): Hairer's
+# exponents alpha = 0.17 on the error and beta = 0.04 on the previous one, in
+# diffrax's form (alpha = (icoeff + pcoeff) / 5, beta = pcoeff / 5)
+PCOEFF, ICOEFF = 0.2, 0.65
+
+
+def step_controller(rtol, atol, params: Params, norm=None) -> HoldAfterRejection:
     """The adaptive step-size control of every launch: diffrax's PID
-    controller (an I controller, diffrax's default coefficients) with the
+    controller with Hairer's PI coefficients (`PCOEFF`, `ICOEFF`), the
     trigger times as jump times (M2) and the step bounded across a hump (M8,
-    `max_step`), ending a step at each crowbar (`CrowbarSteps`); `norm` None
-    is diffrax's RMS norm."""
+    `max_step`), ending a step at each crowbar (`CrowbarSteps`) and not
+    lengthening it right after a rejection (`HoldAfterRejection`); `norm`
+    None is diffrax's RMS norm. Against diffrax's default I controller this
+    takes 16-20% fewer steps at equal or smaller error (docs/performance.md)."""
     extra = {} if norm is None else {"norm": norm}
-    pid = diffrax.PIDController(rtol=rtol, atol=atol, jump_ts=params.circuit.t_trigger, dtmax=max_step(params), **extra)
-    return CrowbarSteps(pid)
+    pid = diffrax.PIDController(
+        rtol=rtol,
+        atol=atol,
+        pcoeff=PCOEFF,
+        icoeff=ICOEFF,
+        jump_ts=params.circuit.t_trigger,
+        dtmax=max_step(params),
+        **extra,
+    )
+    return HoldAfterRejection(CrowbarSteps(pid))
 
 
 def solve_launch(
