@@ -165,11 +165,17 @@ class CrowbarSteps(diffrax.AbstractAdaptiveStepSizeController):
             t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
         )
         k = args.circuit.n_modules
-        z = jax.lax.stop_gradient(jnp.where(keep, y1_candidate, y0))
+        y0, y1_candidate = jax.lax.stop_gradient((y0, y1_candidate))
+        z = jnp.where(keep, y1_candidate, y0)
         u, i = z[:k], z[k : 2 * k]
-        falling = (u > 0.0) & (i > 0.0)
-        t_k = jnp.where(falling, u * args.circuit.C / jnp.where(falling, i, 1.0), jnp.inf)
-        next_t1 = jnp.minimum(next_t1, next_t0 + (1.0 + self.margin) * jax.lax.stop_gradient(jnp.min(t_k)))
+        # du_k/dt = -i_k / C_k with i_k(t) ~ i_k + a_k t, a_k the slope over the step just tried
+        a = (y1_candidate[k : 2 * k] - y0[k : 2 * k]) / jax.lax.stop_gradient(t1 - t0)
+        uC = u * args.circuit.C
+        disc = i * i + 2.0 * a * uC
+        falling = (u > 0.0) & (i > 0.0) & (disc >= 0.0)
+        # the first root of u_k C_k - i_k t - a_k t^2 / 2 = 0, in its stable form
+        t_k = jnp.where(falling, 2.0 * uC / jnp.where(falling, i + jnp.sqrt(jnp.where(falling, disc, 0.0)), 1.0), jnp.inf)
+        next_t1 = jnp.minimum(next_t1, next_t0 + (1.0 + self.margin) * jnp.min(t_k))
         return keep, next_t0, next_t1, made_jump, controller_state, result
 
 

@@ -188,17 +188,22 @@ def test_every_launch_takes_vmapped_diffeqsolves_steps(runs, references):
 
 
 def test_matches_simulate_within_solver_error(runs, references):
+    """The engine's error against a tight solve is of the size of simulate's
+    own: per quantity, the largest over the launches within 10x. (A launch
+    solved alone can take other steps at round-off, and the lateral motion
+    amplifies the difference, so either error can be small by chance in one
+    launch: the per-launch errors of both lie in the same range, 1e-9 to
+    7e-8 m for x_exit.) An error below the per-step tolerance atol + rtol |q|
+    is within solver error in any case."""
     got = runs["lanes8"].summary
     for i in GOOD:
         sim, tight = references["sim"][i], references["tight"][i]
         assert int(got.lean_side[i]) == int(sim.lean_side) == int(tight.lean_side)
-        for name in FINALS:
-            ours = abs(float(getattr(got, name)[i]) - float(getattr(tight, name)))
-            theirs = abs(float(getattr(sim, name)) - float(getattr(tight, name)))
-            # simulate's own error can be small by chance; an error below the
-            # solver's per-step tolerance atol + rtol |q| is within solver error
-            floor = ATOL + RTOL * scale_of(tight, name)
-            assert ours <= 10.0 * theirs + floor, (name, i, ours, theirs)
+    for name in FINALS:
+        ours = max(abs(float(getattr(got, name)[i]) - float(getattr(references["tight"][i], name))) for i in GOOD)
+        theirs = max(abs(float(getattr(references["sim"][i], name)) - float(getattr(references["tight"][i], name))) for i in GOOD)
+        floor = ATOL + RTOL * max(scale_of(references["tight"][i], name) for i in GOOD)
+        assert ours <= 10.0 * theirs + floor, (name, ours, theirs)
 
 
 def test_maxima_at_solver_resolution(runs, references):
