@@ -109,6 +109,11 @@ def gaps_and_rates(z, dz, params: Params) -> tuple[Array, Array]:
     return jax.jvp(lambda zz: front_gaps(zz, params), (z,), (dz,))
 
 
+def _of_side(left, pair):
+    """pair[1] where left, else pair[0] (a select, not a gather under vmap)."""
+    return jnp.where(left, pair[1], pair[0])
+
+
 def criterion(v_y, gaps, v_close, params: Params, thresholds: Thresholds):
     """The pointwise M11 test.
 
@@ -122,11 +127,10 @@ def criterion(v_y, gaps, v_close, params: Params, thresholds: Thresholds):
     right = closed[0] & ~closed[1]
     left = closed[1] & ~closed[0]
     side = jnp.where(right, 1, jnp.where(left, -1, 0)).astype(jnp.int32)
-    s = jnp.where(left, 1, 0)
     one_sided = right | left
     area = params.armature.a * params.armature.c
-    p_impact = jnp.where(one_sided, thresholds.Z * jnp.maximum(v_close[s], 0.0), 0.0)
-    p_contact = jnp.where(one_sided, params.contact.k_f * gaps[s] / area, 0.0)
+    p_impact = jnp.where(one_sided, thresholds.Z * jnp.maximum(_of_side(left, v_close), 0.0), 0.0)
+    p_contact = jnp.where(one_sided, params.contact.k_f * _of_side(left, gaps) / area, 0.0)
     fast = v_y >= thresholds.onset_speed(params)
     severe = (p_impact >= thresholds.p_impact) | (p_contact >= thresholds.p_contact)
     return fast & one_sided & severe, side, p_impact, p_contact
@@ -227,7 +231,6 @@ def monitor_update(m: Monitor, t, z, dz, params: Params, thresholds: Thresholds)
     y_at_v_g = jnp.where(reached, m.y_prev + jnp.clip(frac, 0.0, 1.0) * (y - m.y_prev), m.y_at_v_g)
     first = holds & ~m.onset
     pick = lambda new, old: jnp.where(first, new, old)  # noqa: E731
-    s = jnp.where(side < 0, 1, 0)
     fast = v_y >= v_g
     return Monitor(
         gaps=gaps,
@@ -242,7 +245,7 @@ def monitor_update(m: Monitor, t, z, dz, params: Params, thresholds: Thresholds)
         side=pick(side, m.side),
         impact_pressure=pick(p_impact, m.impact_pressure),
         contact_pressure=pick(p_contact, m.contact_pressure),
-        closing_speed=pick(v_close[s], m.closing_speed),
+        closing_speed=pick(_of_side(side < 0, v_close), m.closing_speed),
         max_impact_pressure=jnp.maximum(m.max_impact_pressure, jnp.where(fast, p_impact, 0.0)),
         max_contact_pressure=jnp.maximum(m.max_contact_pressure, jnp.where(fast, p_contact, 0.0)),
     )

@@ -235,7 +235,9 @@ def step_controller(rtol, atol, params: Params, norm=None) -> HoldAfterRejection
     `max_step`), ending a step at each crowbar (`CrowbarSteps`) and not
     lengthening it right after a rejection (`HoldAfterRejection`); `norm`
     None is diffrax's RMS norm. Against diffrax's default I controller this
-    takes 16-20% fewer steps at equal or smaller error (docs/performance.md)."""
+    takes 18-20% fewer steps at the same rtol and lies on a better
+    work-precision curve (`python -m benchmarks.bench_step_control`,
+    docs/performance.md)."""
     extra = {} if norm is None else {"norm": norm}
     pid = diffrax.PIDController(
         rtol=rtol,

@@ -178,3 +178,35 @@ def test_leaning_side_is_the_distance_weighted_mean_front_position(no04):
     assert abs(mean) > 1e-6
     np.testing.assert_allclose(float(sol.summary.lean_mean), mean, rtol=2e-3)
     assert int(sol.summary.lean_side) == int(np.sign(mean))
+
+
+def test_no_longer_step_right_after_a_rejection():
+    """HoldAfterRejection (Hairer's rule): after a rejected step, the first
+    accepted one is followed by a step no longer than itself; later accepted
+    steps grow again. diffrax's controller alone would lengthen it at once."""
+    import diffrax
+
+    from jaxrail.simulate import ICOEFF, PCOEFF, HoldAfterRejection
+
+    pid = diffrax.PIDController(rtol=1e-6, atol=1e-9, pcoeff=PCOEFF, icoeff=ICOEFF)
+    y = jnp.ones(3)
+    small, large = jnp.full(3, 1e-13), jnp.full(3, 1e-3)
+    term = diffrax.ODETerm(lambda t, y, args: -y)
+
+    def lengths(controller, errors):
+        """Step lengths the controller asks for after each error in turn."""
+        t0, t1 = 0.0, 0.1
+        _, state = controller.init(term, t0, 1.0, y, jnp.asarray(t1), None, None, 5)
+        out = []
+        for err in errors:
+            keep, t0, t1, _, state, _ = controller.adapt_step_size(t0, t1, y, y, None, err, 5, state)
+            out.append((bool(keep), float(t1 - t0)))
+        return out
+
+    held = lengths(HoldAfterRejection(pid), [large, small, small])
+    free = lengths(pid, [large, small, small])
+    (rej, h_retry), (acc1, h_after), (acc2, h_later) = held
+    assert not rej and acc1 and acc2
+    assert h_after <= h_retry  # held: not longer than the step just accepted
+    assert h_later > 2.0 * h_after  # grows again afterwards
+    assert free[0] == held[0] and free[1][1] > 2.0 * h_retry  # what the rule prevents

@@ -312,7 +312,9 @@ def _launch(pv, rtol, atol, out, max_steps=200000, crowbar_steps=False):
 
     crowbar_steps: the crowbar as jaxrail integrates it (jaxrail.circuit,
     jaxrail.simulate.CrowbarSteps): u_k integrates on below 0, and every step
-    is shortened to end just past the next predicted crowbar u_k C_k / i_k."""
+    is shortened to end just past the next predicted crowbar, the first root
+    of u_k C_k - i_k t - a_k t^2 / 2 with a_k the slope of i_k over the step
+    just tried."""
     K = int(pv[P_K])
     wear = int(pv[P_WEAR])
     hump = int(pv[P_HUMP])  # HUMP_RAILS index: bit 0 right rail, bit 1 left rail
@@ -330,6 +332,7 @@ def _launch(pv, rtol, atol, out, max_steps=200000, crowbar_steps=False):
     y[o + ITH] = pv[P_TH0]
     y[o + IOM] = pv[P_OM0]
     k1, k2, k3, k4, k5 = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    slope = np.zeros(K)
     k6, k7, y1, ys, er = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     acc = np.zeros(9)
     acc[7] = np.nan
@@ -380,6 +383,8 @@ def _launch(pv, rtol, atol, out, max_steps=200000, crowbar_steps=False):
         for j in range(n):
             er[j] = h * (E1 * k1[j] + E3 * k3[j] + E4 * k4[j] + E5 * k5[j] + E6 * k6[j] + E7 * k7[j])
         err = _err_norm(er, y, y1, rtol, atol)
+        for k in range(K):
+            slope[k] = (y1[K + k] - y[K + k]) / h
 
         # ---- PI controller (I only after a rejection) ----
         fac11 = err ** EXPO1 if err > 0.0 else 0.0
@@ -456,8 +461,10 @@ def _launch(pv, rtol, atol, out, max_steps=200000, crowbar_steps=False):
             nrej += 1
         if crowbar_steps:
             for k in range(K):
-                if y[k] > 0.0 and y[K + k] > 0.0:
-                    h = min(h, (1.0 + CROWBAR_MARGIN) * y[k] * pv[N_SCALAR + K + k] / y[K + k])
+                uC = y[k] * pv[N_SCALAR + K + k]
+                disc = y[K + k] * y[K + k] + 2.0 * slope[k] * uC
+                if y[k] > 0.0 and y[K + k] > 0.0 and disc >= 0.0:
+                    h = min(h, (1.0 + CROWBAR_MARGIN) * 2.0 * uC / (y[K + k] + np.sqrt(disc)))
 
     out[O_V] = y[o + IVY]
     out[O_T] = t_exit
