@@ -12,9 +12,11 @@ Here one `lax.while_loop` advances `lanes` launches at once, one solver step
 per iteration, with diffrax's own pieces:
 
 - the solver's `step` (Tsit5 by default) on all lanes as one ODE whose state
-  is the (lanes, m) array of flat states and whose time is a (lanes, 1)
-  column, one time per lane: the Runge-Kutta stages are then contractions
-  over the stage axis of a contiguous buffer;
+  is the (m, lanes) array of flat states and whose time is a (1, lanes) row,
+  one time per lane. Every per-lane array keeps the lanes on its last axis,
+  so that each state component is a contiguous row and a sum over the power
+  modules (M2) adds rows (docs/performance.md: a Tsit5 step costs 1.66
+  instead of 2.2 us per lane);
 - per lane, the step-size control of `simulate` (`simulate.step_controller`:
   diffrax's PID controller with the trigger times as jump times, M2, and a
   step boundary at each crowbar), started as `diffeqsolve` starts it, so a
