@@ -202,6 +202,35 @@ def table(results: dict, ways) -> str:
             f"| {'yes' if abs(f['lambda_error_pct']) <= 10 and abs(f['K_w_error_pct']) <= 35 else 'no'} "
             f"| {f['iterations']} | {f['wall_time']:.0f} |"
         )
+    lines += ["", "| way | fits | bounds met | lambda within 10% | K_w within 35% | truth within 2 se (both) "
+              "| K_w 68% profile holds truth |", "|" + "---|" * 7]
+    for way in ways:
+        fs = [f for f in rows if f["way"] == way]
+        if not fs:
+            continue
+
+        def count(pred):
+            return f"{sum(1 for f in fs if pred(f))} of {len(fs)}"
+
+        def within(f):
+            return all(abs(math.log(f["estimates"][n] / f[f"{n}_true"])) < 2 * f["std_errors_relative"][n]
+                       for n in ("K_w", "lambda"))
+
+        def in_profile(f):
+            iv = (f.get("profile_intervals") or {}).get("K_w", {}).get("68", {})
+            lo, hi = iv.get("low"), iv.get("high")
+            return (lo is None or lo <= f["K_w_true"]) and (hi is None or f["K_w_true"] <= hi)
+
+        def lam_ok(f):
+            return abs(f["lambda_error_pct"]) <= 10
+
+        def kw_ok(f):
+            return abs(f["K_w_error_pct"]) <= 35
+
+        lines.append(
+            f"| {way} | {len(fs)} | {count(lambda f: lam_ok(f) and kw_ok(f))} | {count(lam_ok)} | {count(kw_ok)} "
+            f"| {count(within)} | {count(in_profile)} |"
+        )
     return "\n".join(lines)
 
 
@@ -211,7 +240,7 @@ def main(argv=None):
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--ways", default=",".join(WAYS))
     ap.add_argument("--out", default="out/fit_independent")
-    ap.add_argument("--table", action="store_true", help="print the stored fits of --ways as a table, fit none")
+    ap.add_argument("--table", action="store_true", help="print stored fits of --ways, --seeds as tables; no fit")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -221,7 +250,8 @@ def main(argv=None):
         if f["way"] == "default" and "kr" not in f:  # made before k_r became a nuisance parameter
             f.update(way="kr2e6", kr="known (2e6, the default then)")
     if args.table:
-        print(table(results, args.ways.split(",")))
+        seeds = {int(k) for k in args.seeds.split(",")}
+        print(table({"fits": [f for f in results["fits"] if f["seed"] in seeds]}, args.ways.split(",")))
         return
     seeds = [int(s) for s in args.seeds.split(",")]
     for truth_name in args.truths.split(","):
