@@ -209,7 +209,7 @@ def table(results: dict, ways) -> str:
         if not fs:
             continue
 
-        def count(pred):
+        def count(pred, fs=fs):
             return f"{sum(1 for f in fs if pred(f))} of {len(fs)}"
 
         def within(f):
