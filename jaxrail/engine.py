@@ -101,7 +101,8 @@ def _rms_norm(x):
     summation order XLA may choose differently for different lane counts,
     which would make a launch's steps depend, in the last bit, on how many
     launches run beside it."""
-    x = jnp.ravel(x)
+    if x.ndim != 1:  # (a reshape under vmap would move the lanes axis first: a transpose)
+        x = jnp.ravel(x)
     total = x[0] * x[0]
     for j in range(1, x.shape[0]):
         total = total + x[j] * x[j]
