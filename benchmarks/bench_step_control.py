@@ -70,15 +70,22 @@ def main(argv=None) -> int:
         return np.array([z[index(k, "v_y")], sol.ts[-1], z[index(k, "theta")]]), sol.stats
 
     ref = [solve(step_controller(1e-11, 1e-14, p), s)[0] for s in starts]
-    print(f"{'rtol':>6} {'controller':<26} {'steps':>7} {'rejected':>8} {'v err (rel)':>11} {'t err [s]':>9} {'theta err':>9}")
+    head = ("rtol", "controller", "steps", "rejected", "v err (rel)", "t err [s]", "theta err")
+    print("{:>6} {:<26} {:>7} {:>8} {:>11} {:>9} {:>9}".format(*head))
     for rtol in (float(r) for r in args.rtols.split(",")):
-        for name, make in (("diffrax default (I)", diffrax_default), ("jaxrail (PI + hold)", lambda r, a: step_controller(r, a, p))):
+        for name, make in (
+            ("diffrax default (I)", diffrax_default),
+            ("jaxrail (PI + hold)", lambda r, a: step_controller(r, a, p)),
+        ):
             controller = make(rtol, rtol * 1e-3)
             runs = [solve(controller, s) for s in starts]
             err = np.max([np.abs(out - r) / np.array([r[0], 1.0, 1.0]) for (out, _), r in zip(runs, ref)], axis=0)
             steps = np.mean([int(st["num_steps"]) for _, st in runs])
             rejected = np.mean([int(st["num_rejected_steps"]) for _, st in runs])
-            print(f"{rtol:6.0e} {name:<26} {steps:7.1f} {rejected:8.1f} {err[0]:11.2e} {err[1]:9.2e} {err[2]:9.2e}", flush=True)
+            print(
+                f"{rtol:6.0e} {name:<26} {steps:7.1f} {rejected:8.1f} {err[0]:11.2e} {err[1]:9.2e} {err[2]:9.2e}",
+                flush=True,
+            )
     return 0
 
 

@@ -363,9 +363,7 @@ def _solve(
 
     fsal_solver = (
         jax.eval_shape(
-            lambda: solver.init(
-                wide_term, lanes0["tprev"][None], lanes0["tnext"][None], lanes0["z"], lanes0["params"]
-            )
+            lambda: solver.init(wide_term, lanes0["tprev"][None], lanes0["tnext"][None], lanes0["z"], lanes0["params"])
         )
         is not None
     )
@@ -375,7 +373,9 @@ def _solve(
     result_struct = (summary_struct, onset_struct, jnp.int32(0), jnp.int32(0))
     results = _Packing(jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), result_struct))
     out0 = jnp.zeros((n, results.width))
-    adapt = _per_lane(lambda *a: _adapt(*a, rtol=rtol, atol=atol, t_max=t_max, t1_clip_floor=t1_clip_floor, order=order))
+    adapt = _per_lane(
+        lambda *a: _adapt(*a, rtol=rtol, atol=atol, t_max=t_max, t1_clip_floor=t1_clip_floor, order=order)
+    )
     exit_point = _per_lane(lambda *a: _exit_point(solver, *a))
     track = _per_lane(_track)
     monitor_update = _per_lane(lambda m, t, z, dz, p: gouging.monitor_update(m, t, z, dz, p, thresholds))
@@ -408,7 +408,14 @@ def _solve(
         def locate_exits():
             at, valid = _first(crossed, GROUP)
             g = lambda x: x[..., at]  # noqa: E731
-            exit_args = (lane_at(params_, at), valid, g(lane["tprev"]), g(lane["tnext"]), g(dense["y0"]), g(dense["y1"]))
+            exit_args = (
+                lane_at(params_, at),
+                valid,
+                g(lane["tprev"]),
+                g(lane["tnext"]),
+                g(dense["y0"]),
+                g(dense["y1"]),
+            )
             # the barriers keep XLA from fusing the gathers into the root find,
             # so that it compiles to the same code whatever the lane count
             exit_args = jax.lax.optimization_barrier((*exit_args, g(dense["k"])))

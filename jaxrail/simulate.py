@@ -174,7 +174,9 @@ class CrowbarSteps(diffrax.AbstractAdaptiveStepSizeController):
         disc = i * i + 2.0 * a * uC
         falling = (u > 0.0) & (i > 0.0) & (disc >= 0.0)
         # the first root of u_k C_k - i_k t - a_k t^2 / 2 = 0, in its stable form
-        t_k = jnp.where(falling, 2.0 * uC / jnp.where(falling, i + jnp.sqrt(jnp.where(falling, disc, 0.0)), 1.0), jnp.inf)
+        t_k = jnp.where(
+            falling, 2.0 * uC / jnp.where(falling, i + jnp.sqrt(jnp.where(falling, disc, 0.0)), 1.0), jnp.inf
+        )
         next_t1 = jnp.minimum(next_t1, next_t0 + (1.0 + self.margin) * jnp.min(t_k))
         return keep, next_t0, next_t1, made_jump, controller_state, result
 

@@ -201,7 +201,9 @@ def test_matches_simulate_within_solver_error(runs, references):
         assert int(got.lean_side[i]) == int(sim.lean_side) == int(tight.lean_side)
     for name in FINALS:
         ours = max(abs(float(getattr(got, name)[i]) - float(getattr(references["tight"][i], name))) for i in GOOD)
-        theirs = max(abs(float(getattr(references["sim"][i], name)) - float(getattr(references["tight"][i], name))) for i in GOOD)
+        theirs = max(
+            abs(float(getattr(references["sim"][i], name)) - float(getattr(references["tight"][i], name))) for i in GOOD
+        )
         floor = ATOL + RTOL * max(scale_of(references["tight"][i], name) for i in GOOD)
         assert ours <= 10.0 * theirs + floor, (name, ours, theirs)
 
