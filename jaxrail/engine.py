@@ -85,9 +85,9 @@ def _lane_term() -> diffrax.ODETerm:
     return diffrax.ODETerm(vector_field)
 
 
-def _per_lane(fn, **kwargs):
+def _per_lane(fn):
     """vmap over lanes, the last axis of every leaf in and out."""
-    return jax.vmap(fn, in_axes=-1, out_axes=-1, **kwargs)
+    return jax.vmap(fn, in_axes=-1, out_axes=-1)
 
 
 def _wide_vector_field(t, z, params):

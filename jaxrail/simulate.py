@@ -129,9 +129,10 @@ class CrowbarSteps(diffrax.AbstractAdaptiveStepSizeController):
 
     Wraps diffrax's controller (`inner`) and shortens its next step to end
     just past the predicted crowbar u_k = 0 of any discharging module, from
-    the state at the step's start: t_k = u_k C_k / i_k, the step ends at
-    (1 + margin) t_k (a Newton step of the crossing, which the next steps
-    refine). The capacitor voltage seen by the circuit, max(u_k, 0), has a
+    the state at the step's start: t_k is the first root of
+    u_k C_k - i_k t - a_k t^2 / 2 (du_k/dt = -i_k / C_k with i_k rising at
+    a_k, its slope over the step just tried), the step ends at
+    (1 + margin) t_k (the next steps refine the crossing). The capacitor voltage seen by the circuit, max(u_k, 0), has a
     kink there (`jaxrail.circuit.circuit_rates`); inside a step the kink
     costs the error estimate its order, and without this the solver either
     rejects step after step around it or, at rtol 1e-6, leaves errors ~20x
