@@ -124,24 +124,11 @@ def max_step(params: Params):
     return params.hump.tau / (HUMP_STEPS * v_max)
 
 
-class CrowbarSteps(diffrax.AbstractAdaptiveStepSizeController):
-    """Step-size control that ends a step at each module's crowbar (M2).
-
-    Wraps diffrax's controller (`inner`) and shortens its next step to end
-    just past the predicted crowbar u_k = 0 of any discharging module, from
-    the state at the step's start: t_k is the first root of
-    u_k C_k - i_k t - a_k t^2 / 2 (du_k/dt = -i_k / C_k with i_k rising at
-    a_k, its slope over the step just tried), the step ends at
-    (1 + margin) t_k (the next steps refine the crossing). The capacitor voltage seen by the circuit, max(u_k, 0), has a
-    kink there (`jaxrail.circuit.circuit_rates`); inside a step the kink
-    costs the error estimate its order, and without this the solver either
-    rejects step after step around it or, at rtol 1e-6, leaves errors ~20x
-    its tolerance in the muzzle velocity (docs/performance.md). The predicted
-    step is held out of the derivatives (as diffrax holds its step sizes).
-    """
+class _Wrapper(diffrax.AbstractAdaptiveStepSizeController):
+    """A step-size controller that wraps diffrax's (`inner`) and changes only
+    its step-size decision: tolerances, norm and start are the inner one's."""
 
     inner: diffrax.AbstractAdaptiveStepSizeController
-    margin: float = eqx.field(static=True, default=1e-3)
 
     @property
     def rtol(self):
@@ -160,6 +147,26 @@ class CrowbarSteps(diffrax.AbstractAdaptiveStepSizeController):
 
     def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
         return self.inner.init(terms, t0, t1, y0, dt0, args, func, error_order)
+
+
+class CrowbarSteps(_Wrapper):
+    """Step-size control that ends a step at each module's crowbar (M2).
+
+    Wraps diffrax's controller (`inner`) and shortens its next step to end
+    just past the predicted crowbar u_k = 0 of any discharging module, from
+    the state at the step's start: t_k is the first root of
+    u_k C_k - i_k t - a_k t^2 / 2 (du_k/dt = -i_k / C_k with i_k rising at
+    a_k, its slope over the step just tried), the step ends at
+    (1 + margin) t_k (the next steps refine the crossing). The capacitor
+    voltage seen by the circuit, max(u_k, 0), has a kink there
+    (`jaxrail.circuit.circuit_rates`); inside a step the kink costs the
+    error estimate its order, and without this the solver either rejects
+    step after step around it or, at rtol 1e-6, leaves errors ~20x its
+    tolerance in the muzzle velocity (docs/performance.md). The predicted
+    step is held out of the derivatives (as diffrax holds its step sizes).
+    """
+
+    margin: float = eqx.field(static=True, default=1e-3)
 
     def adapt_step_size(self, t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state):
         keep, next_t0, next_t1, made_jump, controller_state, result = self.inner.adapt_step_size(
@@ -182,7 +189,7 @@ class CrowbarSteps(diffrax.AbstractAdaptiveStepSizeController):
         return keep, next_t0, next_t1, made_jump, controller_state, result
 
 
-class HoldAfterRejection(diffrax.AbstractAdaptiveStepSizeController):
+class HoldAfterRejection(_Wrapper):
     """Step-size control that does not lengthen the step right after a
     rejection: the first step accepted after a rejected one is followed by a
     step no longer than itself (Hairer, Norsett and Wanner, Solving ODEs I,
@@ -193,23 +200,6 @@ class HoldAfterRejection(diffrax.AbstractAdaptiveStepSizeController):
     closes every lateral oscillation, tens of times per launch) it rejects
     about as many steps as it accepts (docs/performance.md).
     """
-
-    inner: diffrax.AbstractAdaptiveStepSizeController
-
-    @property
-    def rtol(self):
-        return self.inner.rtol
-
-    @property
-    def atol(self):
-        return self.inner.atol
-
-    @property
-    def norm(self):
-        return self.inner.norm
-
-    def wrap(self, direction):
-        return eqx.tree_at(lambda s: s.inner, self, self.inner.wrap(direction))
 
     def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
         t, state = self.inner.init(terms, t0, t1, y0, dt0, args, func, error_order)
