@@ -37,10 +37,9 @@ def main(argv=None) -> int:
     jax.config.update("jax_enable_x64", True)
     import jaxrail
     from benchmarks.bench_ensemble import reference_starts
-    from jaxrail.dynamics import vector_field
     from jaxrail.params import Start
-    from jaxrail.simulate import CrowbarSteps, max_step, muzzle_event, step_controller
-    from jaxrail.state import index, initial_state
+    from jaxrail.simulate import CrowbarSteps, max_step, solve_launch, step_controller
+    from jaxrail.state import index
 
     p = jaxrail.example(4).params
     k = p.circuit.n_modules
@@ -52,20 +51,7 @@ def main(argv=None) -> int:
         return CrowbarSteps(pid)
 
     def solve(controller, start):
-        sol = diffrax.diffeqsolve(
-            diffrax.ODETerm(vector_field),
-            diffrax.Tsit5(),
-            0.0,
-            10e-3,
-            None,
-            initial_state(p, start),
-            args=p,
-            stepsize_controller=controller,
-            event=muzzle_event(p),
-            saveat=diffrax.SaveAt(t1=True),
-            max_steps=100_000,
-            throw=False,
-        )
+        sol = solve_launch(p, start, saveat=diffrax.SaveAt(t1=True), max_steps=100_000, controller=controller)
         z = sol.ys[-1]
         return np.array([z[index(k, "v_y")], sol.ts[-1], z[index(k, "theta")]]), sol.stats
 

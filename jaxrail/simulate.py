@@ -256,12 +256,14 @@ def solve_launch(
     max_steps: int = 16384,
     track_energy: bool = False,
     adjoint: diffrax.AbstractAdjoint = diffrax.RecursiveCheckpointAdjoint(),
+    controller: diffrax.AbstractStepSizeController | None = None,
 ) -> diffrax.Solution:
     """The diffrax solve of one launch (M1-M9) with any `saveat`: the common
     core of `simulate`, the fits and the chaos measures. The trigger times are
     jump times; the muzzle is a terminal event; failures come back in
-    `sol.result` (use `result_code`)."""
-    controller = step_controller(rtol, atol, params)
+    `sol.result` (use `result_code`). controller: the step-size control
+    (None: `step_controller(rtol, atol, params)`, which then sets rtol, atol)."""
+    controller = step_controller(rtol, atol, params) if controller is None else controller
     return diffrax.diffeqsolve(
         diffrax.ODETerm(vector_field),
         solver,

@@ -30,10 +30,9 @@ import pytest
 
 import jaxrail
 from jaxrail import engine
-from jaxrail.dynamics import vector_field
 from jaxrail.params import DEG, Start
-from jaxrail.simulate import ResultCode, muzzle_event, simulate
-from jaxrail.state import index, initial_state
+from jaxrail.simulate import ResultCode, simulate, solve_launch
+from jaxrail.state import index
 
 N = 20
 NAN_LAUNCH, UNCHARGED_LAUNCH = 4, 5
@@ -116,19 +115,8 @@ def references(batch):
 
     @jax.jit
     def same_controller(p, s):
-        sol = diffrax.diffeqsolve(
-            diffrax.ODETerm(vector_field),
-            diffrax.Tsit5(),
-            0.0,
-            10e-3,
-            None,
-            initial_state(p, s),
-            args=p,
-            stepsize_controller=engine._controller(RTOL, ATOL, p),
-            event=muzzle_event(p),
-            saveat=diffrax.SaveAt(t1=True, dense=True),
-            max_steps=16384,
-            throw=False,
+        sol = solve_launch(
+            p, s, saveat=diffrax.SaveAt(t1=True, dense=True), controller=engine._controller(RTOL, ATOL, p)
         )
         t1 = sol.ts[-1]
         k = p.circuit.n_modules

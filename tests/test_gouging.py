@@ -14,7 +14,7 @@ import jaxrail
 from jaxrail import engine, gouging
 from jaxrail.dynamics import vector_field
 from jaxrail.params import Params, Start
-from jaxrail.simulate import muzzle_event
+from jaxrail.simulate import solve_launch
 from jaxrail.state import index, initial_state
 
 P = Params()  # M9: v_cr ~ 1.47 km/s, A_f = 10 mm x 23 mm, k_f = 2e8 N/m
@@ -140,19 +140,8 @@ def dense_reference_onset(p, start, thresholds):
     times."""
 
     def solve(p, s):  # the engine's own controller: the same steps as the engine
-        return diffrax.diffeqsolve(
-            diffrax.ODETerm(vector_field),
-            diffrax.Tsit5(),
-            0.0,
-            10e-3,
-            None,
-            initial_state(p, s),
-            args=p,
-            stepsize_controller=engine._controller(1e-6, 1e-9, p),
-            event=muzzle_event(p),
-            saveat=diffrax.SaveAt(steps=True, dense=True),
-            max_steps=16384,
-            throw=False,
+        return solve_launch(
+            p, s, saveat=diffrax.SaveAt(steps=True, dense=True), controller=engine._controller(1e-6, 1e-9, p)
         )
 
     sol = jax.jit(solve)(p, start)
