@@ -38,6 +38,7 @@ count, the chunking or the other launches.
 from __future__ import annotations
 
 import functools
+import warnings
 
 import diffrax
 import equinox as eqx
@@ -47,7 +48,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, Int
 
-from jaxrail import gouging
+from jaxrail import gouging, kernels
 from jaxrail.dynamics import LEAN_START_FRACTION, vector_field
 from jaxrail.params import Params, Start
 from jaxrail.simulate import ResultCode, Summary, lean_side, muzzle_event, step_controller
@@ -93,6 +94,22 @@ def _per_lane(fn):
 def _wide_vector_field(t, z, params):
     """All lanes at once: t (1, lanes) [s], z (m, lanes), params with lanes last."""
     return _per_lane(vector_field)(t[0], z, params)
+
+
+_warned_unavailable = False
+
+
+def _fused(fn, *example):
+    """`kernels.lane_kernel(fn, *example)`, or None with a warning (once)
+    where the kernel cannot be built (XLA's kernels are used instead)."""
+    global _warned_unavailable
+    try:
+        return kernels.lane_kernel(fn, *example)
+    except kernels.KernelUnavailable as e:
+        if not _warned_unavailable:
+            warnings.warn(f"jaxrail: the engine runs on XLA's kernels only ({e})", stacklevel=3)
+            _warned_unavailable = True
+        return None
 
 
 def _rms_norm(x):
@@ -240,33 +257,35 @@ def _hermite_extrema(q0, q1, m0, m1, h):
     qq = -0.5 * (B + jnp.where(B >= 0.0, sq, -sq))
     safe = lambda x: jnp.where(x == 0.0, 1.0, x)  # noqa: E731
     r1 = jnp.where(A != 0.0, qq / safe(A), jnp.where(B != 0.0, -C / safe(B), 0.0))
-    r2 = jnp.where(qq != 0.0, C / safe(qq), 0.0)
+    r2 = C / safe(qq)  # a root only where qq != 0 (a select to 0 here keeps gcc from vectorising jaxrail.kernels' loop)
     vals = [q0, q1]
-    for r in (r1, r2):
-        inside = (disc >= 0.0) & (r > 0.0) & (r < 1.0)
+    for r, exists in ((r1, True), (r2, qq != 0.0)):
+        inside = exists & (disc >= 0.0) & (r > 0.0) & (r < 1.0)
         vals.append(jnp.where(inside, p(jnp.clip(r, 0.0, 1.0)), q0))
     vals = jnp.stack(vals)
     return jnp.max(vals), jnp.min(vals)
 
 
-def _track(lane: dict, keep, t_pt, z_pt, dz_pt, m0_z):
-    """Running maxima over the step from (tprev, z) to the accepted point."""
-    params = lane["params"]
+def _running(keep, tprev, tnext, z, k0, t_pt, z_pt, dz_pt, maxima, monitor, params: Params, thresholds):
+    """One lane's running maxima (peak current, max |x|, max |theta|) and
+    gouging monitor (M11) after the step from (tprev, z) to the accepted
+    point (t_pt, z_pt, rate dz_pt); unchanged where not keep. k0 is the
+    solver's first stage of the step [tprev, tnext], so k0 / (tnext - tprev)
+    is the rate at its start (after a jump: the new one)."""
     k = params.circuit.n_modules
-    h = t_pt - lane["tprev"]
+    m0_z = k0 / (tnext - tprev)
+    h = t_pt - tprev
 
     def extrema(take):
-        return _hermite_extrema(take(lane["z"]), take(z_pt), take(m0_z), take(dz_pt), h)
+        return _hermite_extrema(take(z), take(z_pt), take(m0_z), take(dz_pt), h)
 
     i_hi, _ = extrema(lambda v: jnp.sum(v[k : 2 * k]))
     x_hi, x_lo = extrema(lambda v: v[index(k, "x")])
     th_hi, th_lo = extrema(lambda v: v[index(k, "theta")])
-    upd = lambda new, old: jnp.where(keep, jnp.maximum(new, old), old)  # noqa: E731
-    return (
-        upd(i_hi, lane["peak_current"]),
-        upd(jnp.maximum(x_hi, -x_lo), lane["max_abs_x"]),
-        upd(jnp.maximum(th_hi, -th_lo), lane["max_abs_theta"]),
-    )
+    new_maxima = (i_hi, jnp.maximum(x_hi, -x_lo), jnp.maximum(th_hi, -th_lo))
+    new_monitor = gouging.monitor_update(monitor, t_pt, z_pt, dz_pt, params, thresholds)
+    maxima = tuple(jnp.where(keep, jnp.maximum(new, old), old) for new, old in zip(new_maxima, maxima, strict=True))
+    return maxima, jax.tree_util.tree_map(lambda new, old: jnp.where(keep, new, old), new_monitor, monitor)
 
 
 def _summarise(lane: dict, code, t1, z1) -> tuple[Summary, gouging.Onset]:
@@ -333,6 +352,7 @@ def _solve(
     max_steps: int,
     lanes: int,
     thresholds: gouging.Thresholds,
+    fused: bool,
 ) -> BatchResult:
     """The engine's loop over a batch (traced inside `run_batch`)."""
     n = jax.tree_util.tree_leaves(starts)[0].shape[0]
@@ -344,11 +364,18 @@ def _solve(
     for _ in range(100):  # diffeqsolve's t1 - 100 ulp
         t1_clip_floor = jnp.nextafter(t1_clip_floor, -jnp.inf)
     order = solver.error_order(_lane_term())
-    wide_term = diffrax.ODETerm(_wide_vector_field)
     opts = dict(solver=solver, rtol=rtol, atol=atol, t_max=t_max, thresholds=thresholds)
 
     take = lambda tree, i: jax.tree_util.tree_map(lambda x: x[i], tree)  # noqa: E731
     lane_at = lambda tree, i: jax.tree_util.tree_map(lambda x: x[..., i], tree)  # noqa: E731
+    one_params = take(params, 0)
+    wide_vf = _wide_vector_field
+    if fused:
+        shapes = jax.tree_util.tree_map(
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), (initial_state(one_params, take(starts, 0)), one_params)
+        )
+        wide_vf = _fused(vector_field, jax.ShapeDtypeStruct((), jnp.float64), *shapes) or wide_vf
+    wide_term = diffrax.ODETerm(wide_vf)
     inputs = _Packing(take((params, starts), 0))
     batch_rows = inputs.pack((params, starts))  # (n, P): one gather per refill
     start_lanes = jax.vmap(lambda s, p, st: _start_lane(s, p, st, **opts), out_axes=-1)
@@ -377,8 +404,30 @@ def _solve(
         lambda *a: _adapt(*a, rtol=rtol, atol=atol, t_max=t_max, t1_clip_floor=t1_clip_floor, order=order)
     )
     exit_point = _per_lane(lambda *a: _exit_point(solver, *a))
-    track = _per_lane(_track)
-    monitor_update = _per_lane(lambda m, t, z, dz, p: gouging.monitor_update(m, t, z, dz, p, thresholds))
+    running = _per_lane(_running)
+    if fused:
+        example = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[:-1], x.dtype), lanes0)
+        f64 = jax.ShapeDtypeStruct((), jnp.float64)
+        z_ = example["z"]
+        running = (
+            _fused(
+                _running,
+                jax.ShapeDtypeStruct((), jnp.bool_),
+                f64,
+                f64,
+                z_,
+                z_,
+                f64,
+                z_,
+                z_,
+                (f64, f64, f64),
+                example["monitor"],
+                example["params"],
+                jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)), thresholds),
+            )
+            or running
+        )
+    lanes_thresholds = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (*jnp.shape(x), n_lanes)), thresholds)
     summarise = jax.vmap(_summarise, in_axes=-1)  # results come out lanes first, a row each
 
     def body(carry):
@@ -399,7 +448,7 @@ def _solve(
         ok = ok & (solver_result == diffrax.RESULTS.successful)
         crossed = crossed & (lane["slot"] < n)  # idle lanes neither exit nor take an exit slot
         # the rate at the step's end: the solver's FSAL stage (Tsit5, Dopri5) or one more evaluation
-        fsal = solver_state[1] if fsal_solver else _wide_vector_field(lane["tnext"][None], z1, params_)
+        fsal = solver_state[1] if fsal_solver else wide_vf(lane["tnext"][None], z1, params_)
 
         # The muzzle inside the step of the (at most GROUP) lanes that crossed,
         # gathered so that the root find runs on a few lanes only; a lane
@@ -437,10 +486,21 @@ def _solve(
         crossed = crossed & handled
         keep = keep & ~redo
 
-        h = lane["tnext"] - lane["tprev"]
-        m0_z = dense["k"][0] / h  # rate at the step's start (after a jump: the new one)
-        peak_current, max_abs_x, max_abs_theta = track(lane, keep, t_pt, z_pt, dz_pt, m0_z)
-        monitor = monitor_update(lane["monitor"], t_pt, z_pt, dz_pt, params_)
+        maxima = (lane["peak_current"], lane["max_abs_x"], lane["max_abs_theta"])
+        (peak_current, max_abs_x, max_abs_theta), monitor = running(
+            keep,
+            lane["tprev"],
+            lane["tnext"],
+            lane["z"],
+            dense["k"][0],
+            t_pt,
+            z_pt,
+            dz_pt,
+            maxima,
+            lane["monitor"],
+            params_,
+            lanes_thresholds,
+        )
         keep_ = lambda new, old: _where_lanes(keep, new, old)  # noqa: E731
         same = lambda new, old: _where_lanes(redo, old, new)  # noqa: E731
         new = dict(
@@ -457,7 +517,7 @@ def _solve(
             peak_current=peak_current,
             max_abs_x=max_abs_x,
             max_abs_theta=max_abs_theta,
-            monitor=keep_(monitor, lane["monitor"]),
+            monitor=monitor,
         )
 
         # outcome of each lane
@@ -541,6 +601,7 @@ def run_batch(
     lanes: int = DEFAULT_LANES,
     thresholds: gouging.Thresholds = gouging.Thresholds(),
     devices: int | None = None,
+    fused: bool = True,
 ) -> BatchResult:
     """Per-launch results of a batch of launches (leading axis n on every leaf).
 
@@ -551,8 +612,11 @@ def run_batch(
     only the speed); thresholds: the gouging criterion (M11); devices: how
     many local devices share the batch (None: all; on CPU start Python with
     `jax.config.update("jax_num_cpu_devices", 2)` or
-    XLA_FLAGS=--xla_force_host_platform_device_count=2 to use two cores).
-    Returns a BatchResult. A launch that fails is flagged by its
+    XLA_FLAGS=--xla_force_host_platform_device_count=2 to use two cores);
+    fused: the solver's vector-field evaluations as one compiled kernel
+    (`jaxrail.kernels`, 1.5x the throughput, docs/performance.md), else
+    XLA's own; the two agree to round-off, so a launch's results agree
+    within solver error. Returns a BatchResult. A launch that fails is flagged by its
     summary.result (a `ResultCode`) and does not affect the others; no
     result depends on lanes, devices or how a study is cut into batches.
     """
@@ -567,6 +631,7 @@ def run_batch(
         max_steps=max_steps,
         lanes=lanes,
         thresholds=thresholds,
+        fused=fused,
     )
     if d == 1:
         return solve(params, starts)

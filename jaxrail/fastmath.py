@@ -58,7 +58,7 @@ def sin(x):
     n = jnp.round(x * _INV_PIO2)
     r = ((x - n * _PIO2_1) - n * _PIO2_2) - n * _PIO2_3
     z = r * r
-    quadrant = jnp.mod(n, 4.0)
+    quadrant = n - 4.0 * jnp.floor(n * 0.25)  # n mod 4, exact for integer n, and no libm fmod
     s, c = _kernel_sin(r, z), _kernel_cos(z)
     value = jnp.where((quadrant == 0.0) | (quadrant == 2.0), s, c)
     return jnp.where(quadrant >= 2.0, -value, value)

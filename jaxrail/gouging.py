@@ -114,11 +114,12 @@ def _of_side(left, pair):
     return jnp.where(left, pair[1], pair[0])
 
 
-def criterion(v_y, gaps, v_close, params: Params, thresholds: Thresholds):
+def criterion(v_y, gaps, v_close, params: Params, thresholds: Thresholds, v_g=None):
     """The pointwise M11 test.
 
     v_y: axial speed [m/s]; gaps: front compressions (delta_1, delta_2) [m];
-    v_close: closing speed of each side's latest closing [m/s].
+    v_close: closing speed of each side's latest closing [m/s]; v_g: the
+    onset speed [m/s] if already known (else `thresholds.onset_speed`).
     Returns (holds, side, impact_pressure [Pa], contact_pressure [Pa]): side
     +1 when only the right front contact is closed, -1 only the left, 0
     otherwise; the pressures are those of the closed side (0 when side is 0).
@@ -131,7 +132,7 @@ def criterion(v_y, gaps, v_close, params: Params, thresholds: Thresholds):
     area = params.armature.a * params.armature.c
     p_impact = jnp.where(one_sided, thresholds.Z * jnp.maximum(_of_side(left, v_close), 0.0), 0.0)
     p_contact = jnp.where(one_sided, params.contact.k_f * _of_side(left, gaps) / area, 0.0)
-    fast = v_y >= thresholds.onset_speed(params)
+    fast = v_y >= (thresholds.onset_speed(params) if v_g is None else v_g)
     severe = (p_impact >= thresholds.p_impact) | (p_contact >= thresholds.p_contact)
     return fast & one_sided & severe, side, p_impact, p_contact
 
@@ -142,8 +143,9 @@ class Monitor(eqx.Module):
     gaps, rates: front compressions [m] and their rates [m/s] at the last
     accepted point; v_close: closing speed of each side's latest closing [m/s]
     (0 before any); y_prev, v_prev: axial position [m] and speed [m/s] at the
-    last accepted point; y_at_v_g: where v_y first reached v_g [m] (nan if
-    never); onset fields: as `Onset`; max_impact_pressure, max_contact_pressure:
+    last accepted point; v_g: the onset speed [m/s] (`Thresholds.onset_speed`,
+    resolved once per launch); y_at_v_g: where v_y first reached v_g [m]
+    (nan if never); onset fields: as `Onset`; max_impact_pressure, max_contact_pressure:
     largest Z v_n and N/A_f of a one-sided front contact at v_y >= v_g [Pa]
     (0 if none), the quantities the thresholds cut.
     """
@@ -153,6 +155,7 @@ class Monitor(eqx.Module):
     v_close: Float[Array, " 2"]
     y_prev: Float[Array, ""]
     v_prev: Float[Array, ""]
+    v_g: Float[Array, ""]
     y_at_v_g: Float[Array, ""]
     onset: Bool[Array, ""]
     time: Float[Array, ""]
@@ -202,6 +205,7 @@ def monitor_init(t, z, dz, params: Params, thresholds: Thresholds) -> Monitor:
         v_close=jnp.zeros(2),
         y_prev=z[index(k, "y")],
         v_prev=z[index(k, "v_y")],
+        v_g=jnp.asarray(thresholds.onset_speed(params), jnp.float64),
         y_at_v_g=nan,
         onset=jnp.asarray(False),
         time=nan,
@@ -224,8 +228,8 @@ def monitor_update(m: Monitor, t, z, dz, params: Params, thresholds: Thresholds)
     closing = (m.gaps <= 0.0) & (gaps > 0.0)
     w = jnp.where(closing, -m.gaps / jnp.where(closing, gaps - m.gaps, 1.0), 0.0)
     v_close = jnp.where(closing, m.rates + w * (rates - m.rates), m.v_close)
-    holds, side, p_impact, p_contact = criterion(v_y, gaps, v_close, params, thresholds)
-    v_g = thresholds.onset_speed(params)
+    v_g = m.v_g
+    holds, side, p_impact, p_contact = criterion(v_y, gaps, v_close, params, thresholds, v_g)
     reached = jnp.isnan(m.y_at_v_g) & (v_y >= v_g)
     frac = jnp.where(reached & (v_y > m.v_prev), (v_g - m.v_prev) / jnp.where(v_y > m.v_prev, v_y - m.v_prev, 1.0), 1.0)
     y_at_v_g = jnp.where(reached, m.y_prev + jnp.clip(frac, 0.0, 1.0) * (y - m.y_prev), m.y_at_v_g)
@@ -238,6 +242,7 @@ def monitor_update(m: Monitor, t, z, dz, params: Params, thresholds: Thresholds)
         v_close=v_close,
         y_prev=y,
         v_prev=v_y,
+        v_g=v_g,
         y_at_v_g=y_at_v_g,
         onset=m.onset | holds,
         time=pick(jnp.asarray(t, jnp.float64), m.time),

@@ -2,10 +2,14 @@
 M1-M9, M11).
 
 The engine is diffrax's Tsit5 step and PID controller run lane by lane, so
-each launch must take exactly the steps of `vmap(diffrax.diffeqsolve)` with
-the engine's controller (simulate's, with an error norm of fixed summation
-order): equal step counts, the final state and exit time (the M6 muzzle
-root) equal up to the round-off of vectorising over lanes. Against simulate
+with XLA's vector field (fused=False) each launch must take exactly the
+steps of `vmap(diffrax.diffeqsolve)` with the engine's controller
+(simulate's, with an error norm of fixed summation order): equal step
+counts, the final state and exit time (the M6 muzzle root) equal up to the
+round-off of vectorising over lanes. The default compiled kernels
+(jaxrail.kernels, tests/test_kernels.py) round some sums differently, so
+their launches part from those at round-off and are held to the solver-error
+test below, as simulate is. Against simulate
 itself (whose norm sums in XLA's order) the trajectories part at round-off
 and must agree within solver error: the engine's error against a 100x
 tighter solve is at most a few times simulate's. The running maxima are at
@@ -94,6 +98,7 @@ def runs(batch):
     out = {
         "lanes8": engine.run_batch(params, starts, lanes=8, devices=1),
         "lanes24": engine.run_batch(params, starts, lanes=24, devices=1),
+        "xla": engine.run_batch(params, starts, lanes=8, devices=1, fused=False),
     }
     half = N // 2
     cuts = (slice(0, half), slice(half, N))
@@ -147,13 +152,15 @@ def references(batch):
 
 def scale_of(summary, name, i=None):
     pick = (lambda a: a) if i is None else (lambda a: a[i])
+    if name in MAXIMA:
+        return abs(float(pick(getattr(summary, name))))
     if name.startswith("wear"):
         return max(abs(float(pick(summary.wear_right))), abs(float(pick(summary.wear_left))))
     return abs(float(pick(getattr(summary, FINALS[name]))))
 
 
 def test_every_launch_takes_vmapped_diffeqsolves_steps(runs, references):
-    got = runs["lanes8"].summary
+    got = runs["xla"].summary
     k = jaxrail.example(4).params.circuit.n_modules
     for i in GOOD:
         t1, z1, num_steps, _ = references["diffrax"][i]
@@ -175,19 +182,21 @@ def test_every_launch_takes_vmapped_diffeqsolves_steps(runs, references):
             assert diff <= 1e-2 * RTOL * scale_of(got, name, i), (name, i, diff)
 
 
-def test_matches_simulate_within_solver_error(runs, references):
+@pytest.mark.parametrize("run", ["lanes8", "xla"])
+def test_matches_simulate_within_solver_error(runs, references, run):
     """The engine's error against a tight solve is of the size of simulate's
-    own: per quantity, the largest over the launches within 10x. (A launch
+    own: per quantity (final values and running maxima), the largest over
+    the launches within 10x. (A launch
     solved alone can take other steps at round-off, and the lateral motion
     amplifies the difference, so either error can be small by chance in one
     launch: the per-launch errors of both lie in the same range, 1e-9 to
     7e-8 m for x_exit.) An error below the per-step tolerance atol + rtol |q|
     is within solver error in any case."""
-    got = runs["lanes8"].summary
+    got = runs[run].summary
     for i in GOOD:
         sim, tight = references["sim"][i], references["tight"][i]
         assert int(got.lean_side[i]) == int(sim.lean_side) == int(tight.lean_side)
-    for name in FINALS:
+    for name in (*FINALS, *MAXIMA):
         ours = max(abs(float(getattr(got, name)[i]) - float(getattr(references["tight"][i], name))) for i in GOOD)
         theirs = max(
             abs(float(getattr(references["sim"][i], name)) - float(getattr(references["tight"][i], name))) for i in GOOD
@@ -199,8 +208,10 @@ def test_matches_simulate_within_solver_error(runs, references):
 def test_maxima_at_solver_resolution(runs, references):
     """Peak current, max |x|, max |theta|: the extremum over each accepted step
     of the step's cubic Hermite interpolant agrees with the same solve's dense
-    solution sampled 20001 times (about 0.2 us apart; steps are ~3 us)."""
-    got = runs["lanes8"].summary
+    solution sampled 20001 times (about 0.2 us apart; steps are ~3 us). (The
+    compiled kernels' run takes other steps: its maxima are held to the
+    solver-error test above.)"""
+    got = runs["xla"].summary
     for i in GOOD:
         maxima = references["diffrax"][i][3]
         for name in MAXIMA:

@@ -119,12 +119,14 @@ def mirrored_pair():
 
 @pytest.fixture(scope="module")
 def hump_runs():
+    """The mirrored pair with the compiled kernels (the default) and with
+    XLA's evaluation, which takes exactly diffeqsolve's steps."""
     p, params, starts = mirrored_pair()
-    return p, starts, engine.run_batch(params, starts, lanes=2)
+    return p, starts, engine.run_batch(params, starts, lanes=2), engine.run_batch(params, starts, lanes=2, fused=False)
 
 
 def test_mirrored_launch_gives_the_mirrored_onset(hump_runs):
-    _, _, res = hump_runs
+    _, _, res, _ = hump_runs
     g = res.gouging
     assert bool(g.onset[0]) and bool(g.onset[1])
     assert int(g.side[0]) == -int(g.side[1]) != 0
@@ -177,13 +179,17 @@ def dense_reference_onset(p, start, thresholds):
 def test_onset_at_solver_resolution(hump_runs):
     """The engine's onset is the first accepted step at or after the onset on
     a 0.01 us grid of the dense solution (steps are ~1.5 us there), on the
-    same side; the launch itself took exactly the reference solve's steps."""
-    p, starts, res = hump_runs
+    same side; the launch itself took exactly the reference solve's steps.
+    With the compiled kernels the steps part at round-off: the onset is on
+    the same side within the same two steps' time."""
+    p, starts, res, xla = hump_runs
     start = jax.tree_util.tree_map(lambda x: x[0], starts)
     thresholds = gouging.Thresholds()
     t_dense, side_dense, ts = dense_reference_onset(p, start, thresholds)
     after = ts[ts >= t_dense]
-    t_engine = float(res.gouging.time[0])
-    assert int(res.gouging.side[0]) == side_dense
+    t_engine = float(xla.gouging.time[0])
+    assert int(xla.gouging.side[0]) == side_dense
     assert t_engine in (after[0], after[1])
-    assert int(res.num_accepted[0]) == len(ts)
+    assert int(xla.num_accepted[0]) == len(ts)
+    assert int(res.gouging.side[0]) == side_dense
+    assert after[0] - (after[1] - after[0]) <= float(res.gouging.time[0]) <= after[1] + (after[1] - after[0])
