@@ -142,12 +142,29 @@ class _Writer:
     def __init__(self):
         self.lines: list[str] = []
         self._count = 0
+        self._loads: dict[str, str] = {}  # input placeholder -> its load, then its local
 
     def local(self, expr: str) -> str:
         name = f"v{self._count}"
         self._count += 1
         self.lines.append(f"const double {name} = {expr};")
         return name
+
+    def input(self, load: str) -> str:
+        """A placeholder for an input element, loaded where it is first used
+        (loads all at the top would keep every input live in a register)."""
+        placeholder = f"@{len(self._loads)}@"
+        self._loads[placeholder] = load
+        return placeholder
+
+    def use(self, value: str) -> str:
+        """value, with an input placeholder loaded into a local."""
+        load = self._loads.get(value)
+        if load is None:
+            return value
+        if not load.startswith("v"):
+            self._loads[value] = load = self.local(load)
+        return load
 
     def run(self, closed: jex_core.ClosedJaxpr, values: list[np.ndarray]) -> list[np.ndarray]:
         """The outputs of a closed jaxpr applied to `values`."""
@@ -216,9 +233,9 @@ class _Writer:
             moved = np.transpose(a, keep + list(p["axes"])).reshape(*[a.shape[d] for d in keep], -1)
             out = np.empty(moved.shape[:-1], object)
             for index in np.ndindex(out.shape):
-                acc = moved[index][0]
+                acc = self.use(moved[index][0])
                 for term in moved[index][1:]:
-                    acc = self.local(op.format(acc, term))
+                    acc = self.local(op.format(acc, self.use(term)))
                 out[index] = acc
             return [out]
         raise KernelUnavailable(f"the kernel generator does not write the operation {name!r}")
@@ -233,7 +250,7 @@ class _Writer:
             shape = np.broadcast_shapes(*[a.shape for a in args])
             out = np.empty(shape, object)
             for index in np.ndindex(shape):
-                operands = [a[index] if a.ndim else a[()] for a in (np.broadcast_to(a, shape) for a in args)]
+                operands = [self.use(a[index] if a.ndim else a[()]) for a in (np.broadcast_to(a, shape) for a in args)]
                 out[index] = self.local(fmt(*operands))
             return out
 
@@ -300,13 +317,20 @@ def _source(closed: jex_core.ClosedJaxpr) -> str:
     for j, aval in enumerate(in_avals):
         names = np.empty(aval.shape, object)
         for e, index in enumerate(np.ndindex(aval.shape)):
-            names[index] = writer.local(f"in{j}[{e} * lanes + l]")
+            names[index] = writer.input(f"in{j}[{e} * lanes + l]")
         inputs.append(names)
-    outs = writer.run(closed, inputs)
-    body = list(writer.lines)
+    outs = [[writer.use(x) for x in np.ravel(out)] for out in writer.run(closed, inputs)]
+    # each output stored right after the line that computes it, so that it
+    # need not stay live to the end of the loop body
+    stores: dict[str, list[str]] = {}
     for j, out in enumerate(outs):
-        for e, expr in enumerate(np.ravel(out)):
-            body.append(f"out{j}[{e} * lanes + l] = {expr};")
+        for e, expr in enumerate(out):
+            stores.setdefault(expr, []).append(f"out{j}[{e} * lanes + l] = {expr};")
+    body = []
+    for line in writer.lines:
+        body.append(line)
+        body += stores.pop(line.split(" ", 3)[2], [])
+    body += [store for pending in stores.values() for store in pending]  # constants
     params = [f"ffi::Buffer<ffi::F64> a{j}" for j in range(len(in_avals))]
     params += [f"ffi::ResultBuffer<ffi::F64> r{j}" for j in range(len(out_avals))]
     lines = [_PRELUDE, f"static ffi::Error @SYMBOL@_impl({', '.join(params)}) {{"]
