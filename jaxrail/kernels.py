@@ -41,10 +41,13 @@ import numpy as np
 from jax.extend import core as jex_core
 
 # IEEE arithmetic (-ffp-contract=off, no fast-math); errno and FP traps off
-# so that sqrt and floor inline and selects vectorise; AVX2 vectors in full
+# so that sqrt and floor inline and selects vectorise; AVX2 vectors in full;
+# instructions scheduled before register allocation, register pressure
+# aware (the vector field: 0.123 -> 0.102 us per lane, docs/performance.md)
 CXX_FLAGS = (
     "-O3", "-march=native", "-mprefer-vector-width=256", "-fPIC", "-shared", "-std=c++17",
     "-fopenmp-simd", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math",
+    "-fschedule-insns", "-fsched-pressure",
 )  # fmt: skip
 
 
@@ -264,6 +267,8 @@ class _Writer:
         if kind == np.bool_ and name in ("and", "or", "xor", "not"):
             logic = {"and": "({} * {})", "or": "jr_max({}, {})", "xor": "(({} != {}) ? 1.0 : 0.0)", "not": "(1.0 - {})"}
             return each(lambda *xs: logic[name].format(*xs))
+        if name == "is_finite":
+            return each(lambda x: f"((std::fabs({x}) <= 0x1.fffffffffffffp+1023) ? 1.0 : 0.0)")
         if name == "neg":
             return each(lambda x: f"(-{x})")
         if name in _CALLS:

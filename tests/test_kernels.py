@@ -49,6 +49,7 @@ def mixed(x, y, flag, count, pair):
         jnp.sum(pair) + jnp.max(jnp.concatenate([pair, x[None]])) + jnp.min(pair),
         n.astype(jnp.float64),
         x - 4.0 * jnp.floor(x * 0.25),
+        jnp.isfinite(x).astype(jnp.float64),
     ]
     contracted = [x * y - x / y, jnp.sum(pair * x), jnp.abs(y) ** 2 + x]
     return {"exact": jnp.stack(exact), "contracted": jnp.stack(contracted), "logic": logic, "n": n}
