@@ -10,7 +10,9 @@ monitor on, rtol 1e-6, atol 1e-9, float64, both cores. Side by side in one
 run, each warmed up first with compile (or cache load) timed apart:
 
   (a) jaxrail's engine, `engine.run_batch`, the batch shared by the local
-      devices (two CPU devices = both cores);
+      devices (two CPU devices = both cores), and (a') the same with XLA's
+      evaluation of the vector field and monitor instead of the compiled
+      lane kernels (`fused=False`, jaxrail.kernels);
   (b) the naive jit(vmap(diffeqsolve)) (`simulate.solve_launch` vmapped), one
       device, as the obvious code runs;
   (c) scipy solve_ivp (RK45) with the NumPy right-hand side of
@@ -92,13 +94,13 @@ def jax_batch(n: int, seed: int = 0):
     return params, starts
 
 
-def bench_engine(n: int, lanes: int, devices: int, repeat: int) -> dict:
+def bench_engine(n: int, lanes: int, devices: int, repeat: int, fused: bool = True) -> dict:
     import jax
 
     from jaxrail import engine
 
     params, starts = jax_batch(n)
-    run = lambda: jax.block_until_ready(engine.run_batch(params, starts, lanes=lanes, devices=devices))  # noqa: E731
+    run = lambda: jax.block_until_ready(engine.run_batch(params, starts, lanes=lanes, devices=devices, fused=fused))  # noqa: E731
     t0 = time.perf_counter()
     run()
     first = time.perf_counter() - t0
@@ -390,6 +392,8 @@ def main(argv=None) -> int:
     numba_r = bench_numba(args.n, args.devices, args.repeat)
     print("(a) engine ...", file=sys.stderr, flush=True)
     eng = bench_engine(args.n, lanes, args.devices, args.repeat)
+    print("(a') engine, XLA's vector field ...", file=sys.stderr, flush=True)
+    eng_xla = bench_engine(args.n, lanes, args.devices, args.repeat, fused=False)
     print("(b) naive vmap(diffeqsolve) ...", file=sys.stderr, flush=True)
     naive = bench_naive(args.naive_n, 1)
     print("(c) scipy ...", file=sys.stderr, flush=True)
@@ -401,6 +405,7 @@ def main(argv=None) -> int:
     numba_cs = bench_numba(args.n, args.devices, args.repeat, crowbar_steps=True)
     rows = [
         row("(a) jaxrail engine", eng, numba_r),
+        row("(a') engine, XLA's kernels", eng_xla, numba_r),
         row("(b) jit(vmap(diffeqsolve))", naive, numba_r),
         row("(c) scipy solve_ivp + NumPy", scipy_r, numba_r),
         row("(d) numba Dopri5 (prange)", numba_r, numba_r),
