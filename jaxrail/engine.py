@@ -19,12 +19,21 @@ per iteration, with diffrax's own pieces:
   instead of 2.2 us per lane);
 - per lane, the step-size control of `simulate` (`simulate.step_controller`:
   diffrax's PID controller with the trigger times as jump times, M2, and a
-  step boundary at each crowbar), started as `diffeqsolve` starts it, so a
-  launch takes exactly the steps of `vmap(diffeqsolve)` (batched, XLA
-  rounds the vector field as here; a launch solved alone can part from it
-  at round-off, within solver error);
+  step boundary at each crowbar), started as `diffeqsolve` starts it, so
+  with XLA's vector field a launch takes exactly the steps of
+  `vmap(diffeqsolve)` (batched, XLA rounds the vector field as here; a
+  launch solved alone can part from it at round-off, within solver error);
 - the muzzle y = L_b (M6) located inside the final step on the solver's dense
-  interpolant by the Newton root find `simulate` uses.
+  interpolant by the Newton root find `simulate` uses;
+- by default (fused=True) the vector field and the per-step running
+  quantities below evaluated by compiled lane kernels (`jaxrail.kernels`:
+  their jaxprs written out as one C++ loop over the lanes, an XLA FFI call),
+  1.4x the throughput of XLA's own evaluation, which XLA-CPU splits into
+  ~20 kernels that each recompute the intermediates they share. The two
+  agree to round-off (XLA contracts some products and sums into fused
+  multiply-adds), so with fused=False a launch takes exactly
+  `vmap(diffeqsolve)`'s steps and with the kernels it agrees within solver
+  error (tests/test_engine.py).
 
 A lane that finishes writes its launch's results to that launch's slot and is
 refilled with the next launch of the batch. At every accepted step a lane
