@@ -100,25 +100,36 @@ def _per_lane(fn):
     return jax.vmap(fn, in_axes=-1, out_axes=-1)
 
 
-def _wide_vector_field(t, z, params):
-    """All lanes at once: t (1, lanes) [s], z (m, lanes), params with lanes last."""
-    return _per_lane(vector_field)(t[0], z, params)
+def _row_vector_field(t, z, params):
+    """The vector field of one lane whose time is a 1-vector t [s] (a lane's
+    column of the engine's (1, lanes) time row)."""
+    return vector_field(t[0], z, params)
 
 
 _warned_unavailable = False
 
 
-def _fused(fn, *example):
-    """`kernels.lane_kernel(fn, *example)`, or None with a warning (once)
-    where the kernel cannot be built (XLA's kernels are used instead)."""
-    global _warned_unavailable
-    try:
-        return kernels.lane_kernel(fn, *example)
-    except kernels.KernelUnavailable as e:
-        if not _warned_unavailable:
-            warnings.warn(f"jaxrail: the engine runs on XLA's kernels only ({e})", stacklevel=3)
-            _warned_unavailable = True
-        return None
+def _lanewise(fn, fused: bool):
+    """One lane's function fn over lanes-last arguments: vmapped, or with
+    `fused` a compiled kernel (`kernels.lane_kernel`) built for the shapes
+    of the arguments it is called with; where that kernel cannot be built,
+    vmapped, with a warning (once)."""
+    vmapped = _per_lane(fn)
+    if not fused:
+        return vmapped
+
+    def call(*args):
+        global _warned_unavailable
+        one_lane = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[:-1], x.dtype), args)
+        try:
+            return kernels.lane_kernel(fn, *one_lane)(*args)
+        except kernels.KernelUnavailable as e:
+            if not _warned_unavailable:
+                warnings.warn(f"jaxrail: the engine runs on XLA's kernels only ({e})", stacklevel=2)
+                _warned_unavailable = True
+            return vmapped(*args)
+
+    return call
 
 
 def _rms_norm(x):
@@ -266,7 +277,7 @@ def _hermite_extrema(q0, q1, m0, m1, h):
     qq = -0.5 * (B + jnp.where(B >= 0.0, sq, -sq))
     safe = lambda x: jnp.where(x == 0.0, 1.0, x)  # noqa: E731
     r1 = jnp.where(A != 0.0, qq / safe(A), jnp.where(B != 0.0, -C / safe(B), 0.0))
-    r2 = C / safe(qq)  # a root only where qq != 0 (a select to 0 here keeps gcc from vectorising jaxrail.kernels' loop)
+    r2 = C / safe(qq)  # a root where qq != 0 (a select to 0 here stops gcc vectorising the kernel)
     vals = [q0, q1]
     for r, exists in ((r1, True), (r2, qq != 0.0)):
         inside = exists & (disc >= 0.0) & (r > 0.0) & (r < 1.0)
@@ -377,13 +388,8 @@ def _solve(
 
     take = lambda tree, i: jax.tree_util.tree_map(lambda x: x[i], tree)  # noqa: E731
     lane_at = lambda tree, i: jax.tree_util.tree_map(lambda x: x[..., i], tree)  # noqa: E731
-    one_params = take(params, 0)
-    wide_vf = _wide_vector_field
-    if fused:
-        shapes = jax.tree_util.tree_map(
-            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), (initial_state(one_params, take(starts, 0)), one_params)
-        )
-        wide_vf = _fused(vector_field, jax.ShapeDtypeStruct((), jnp.float64), *shapes) or wide_vf
+    # all lanes at once: t (1, lanes) [s], z (m, lanes), params with lanes last
+    wide_vf = _lanewise(_row_vector_field, fused)
     wide_term = diffrax.ODETerm(wide_vf)
     inputs = _Packing(take((params, starts), 0))
     batch_rows = inputs.pack((params, starts))  # (n, P): one gather per refill
@@ -413,29 +419,7 @@ def _solve(
         lambda *a: _adapt(*a, rtol=rtol, atol=atol, t_max=t_max, t1_clip_floor=t1_clip_floor, order=order)
     )
     exit_point = _per_lane(lambda *a: _exit_point(solver, *a))
-    running = _per_lane(_running)
-    if fused:
-        example = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[:-1], x.dtype), lanes0)
-        f64 = jax.ShapeDtypeStruct((), jnp.float64)
-        z_ = example["z"]
-        running = (
-            _fused(
-                _running,
-                jax.ShapeDtypeStruct((), jnp.bool_),
-                f64,
-                f64,
-                z_,
-                z_,
-                f64,
-                z_,
-                z_,
-                (f64, f64, f64),
-                example["monitor"],
-                example["params"],
-                jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)), thresholds),
-            )
-            or running
-        )
+    running = _lanewise(_running, fused)
     lanes_thresholds = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (*jnp.shape(x), n_lanes)), thresholds)
     summarise = jax.vmap(_summarise, in_axes=-1)  # results come out lanes first, a row each
 
@@ -622,12 +606,13 @@ def run_batch(
     many local devices share the batch (None: all; on CPU start Python with
     `jax.config.update("jax_num_cpu_devices", 2)` or
     XLA_FLAGS=--xla_force_host_platform_device_count=2 to use two cores);
-    fused: the solver's vector-field evaluations as one compiled kernel
-    (`jaxrail.kernels`, 1.5x the throughput, docs/performance.md), else
-    XLA's own; the two agree to round-off, so a launch's results agree
-    within solver error. Returns a BatchResult. A launch that fails is flagged by its
-    summary.result (a `ResultCode`) and does not affect the others; no
-    result depends on lanes, devices or how a study is cut into batches.
+    fused: the vector field and the per-step running quantities as
+    compiled kernels (`jaxrail.kernels`, 1.4x the throughput,
+    docs/performance.md), else XLA's evaluation; the two agree to
+    round-off, so a launch's results agree within solver error. Returns a
+    BatchResult. A launch that fails is flagged by its summary.result (a
+    `ResultCode`) and does not affect the others; no result depends on
+    lanes, devices or how a study is cut into batches.
     """
     n = jax.tree_util.tree_leaves(starts)[0].shape[0]
     d = _n_devices(devices, n)

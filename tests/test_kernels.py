@@ -113,7 +113,7 @@ def test_vector_field_matches_xla(no):
     sds = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[:-1], x.dtype), (z, params))
     compiled = jax.jit(kernels.lane_kernel(vector_field, jax.ShapeDtypeStruct((), jnp.float64), *sds))
     got = np.asarray(compiled(t, z, params))
-    want = np.asarray(engine._wide_vector_field(t, z, params))
+    want = np.asarray(jax.jit(engine._per_lane(engine._row_vector_field))(t, z, params))
     assert np.all(np.isfinite(want))
     # per state rate, on the scale of that rate over the lanes: the sums over
     # the modules (M2) round in another order or with fused multiply-adds
