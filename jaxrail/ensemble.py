@@ -87,8 +87,8 @@ OUTPUT_ATTRS = {
 # Modules whose source decides the per-launch numbers (hashed into the
 # configuration hash, so a checkpoint is not resumed by changed code).
 NUMERICS_MODULES = (
-    "circuit", "contact", "dynamics", "engine", "friction", "gouging", "params",
-    "propulsion", "rails", "sampling", "simulate", "state", "wear",
+    "circuit", "contact", "dynamics", "engine", "fastmath", "friction", "gouging", "kernels",
+    "params", "propulsion", "rails", "sampling", "simulate", "state", "wear",
 )  # fmt: skip
 
 

@@ -393,8 +393,8 @@ def _compile(source: str) -> Path:
     return library
 
 
-_REGISTERED: dict[str, str] = {}
-_LIBRARIES: list[ctypes.CDLL] = []
+_REGISTERED: dict[str, str] = {}  # FFI target name -> its C++ source (to read it: print one)
+_LIBRARIES: list[ctypes.CDLL] = []  # loaded libraries, kept so that none is unloaded under XLA
 
 
 def lane_kernel(fn, *example):
