@@ -54,24 +54,24 @@ def _names(text: str) -> list[str]:
     return names
 
 
-def _sigma_pair(text: str) -> tuple[float, float]:
-    try:
-        x, t = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected X0_MM,THETA0_DEG, e.g. 0.1,0.1, got {text!r}") from None
-    if not (x > 0 and t > 0 and math.isfinite(x) and math.isfinite(t)):
-        raise argparse.ArgumentTypeError(f"both sigmas must be positive, got {text!r}")
-    return x, t
+def _positive_pair(form: str, example: str, what: str):
+    """An argparse type for two positive finite numbers "A,B" (form names
+    them, example shows one, what names them in the error)."""
+
+    def parse(text: str) -> tuple[float, float]:
+        try:
+            a, b = (float(v) for v in text.split(","))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {form}, e.g. {example}, got {text!r}") from None
+        if not (a > 0 and b > 0 and math.isfinite(a) and math.isfinite(b)):
+            raise argparse.ArgumentTypeError(f"{what} must be positive, got {text!r}")
+        return a, b
+
+    return parse
 
 
-def _kr_prior(text: str) -> tuple[float, float]:
-    try:
-        median, sigma = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected MEDIAN,SIGMA_LN, e.g. 1.414e6,0.347, got {text!r}") from None
-    if not (median > 0 and sigma > 0 and math.isfinite(median) and math.isfinite(sigma)):
-        raise argparse.ArgumentTypeError(f"median and sigma must be positive, got {text!r}")
-    return median, sigma
+_sigma_pair = _positive_pair("X0_MM,THETA0_DEG", "0.1,0.1", "both sigmas")
+_kr_prior = _positive_pair("MEDIAN,SIGMA_LN", "1.414e6,0.347", "median and sigma")
 
 
 def kr_mode(args) -> str:
