@@ -8,6 +8,10 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
+from jaxrail.config import ConfigError as ConfigError  # noqa: E402
+from jaxrail.config import Scenario as Scenario  # noqa: E402
+from jaxrail.config import load_scenario as load_scenario  # noqa: E402
+from jaxrail.examples import example as example  # noqa: E402
 from jaxrail.params import Armature as Armature  # noqa: E402
 from jaxrail.params import Circuit as Circuit
 from jaxrail.params import Contact as Contact
@@ -24,10 +28,5 @@ from jaxrail.simulate import Solution as Solution
 from jaxrail.simulate import Summary as Summary
 from jaxrail.simulate import simulate as simulate
 from jaxrail.state import State as State  # noqa: E402
-
-from jaxrail.config import ConfigError as ConfigError  # noqa: E402
-from jaxrail.config import Scenario as Scenario  # noqa: E402
-from jaxrail.config import load_scenario as load_scenario  # noqa: E402
-from jaxrail.examples import example as example  # noqa: E402
 
 __version__ = "0.1.0"

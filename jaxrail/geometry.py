@@ -13,7 +13,7 @@ forward from the armature's rear end (the arm tips).
 import dataclasses
 import math
 from collections.abc import Callable
-from typing import NamedTuple, Union
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -189,7 +189,7 @@ def pressure_centre_offset(g: CArmatureGeometry, n_arc: int = 513):
 
 # --- trailing arm as a variable-section cantilever, MODEL.md M3, M4 ---
 
-Thickness = Union[Callable, jax.Array, np.ndarray, float]
+Thickness = Callable | jax.Array | np.ndarray | float
 
 
 def _arm_quadrature(l_a, t: Thickness, n: int):

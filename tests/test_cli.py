@@ -64,7 +64,8 @@ def test_bad_input_one_line_exit_2(args, needle, capsys):
 def test_console_script_reports_bad_config_without_traceback(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[armature]\nm = 0\n")
-    r = subprocess.run([sys.executable, "-m", "jaxrail.cli", "simulate", "--config", str(bad)], capture_output=True, text=True)
+    cmd = [sys.executable, "-m", "jaxrail.cli", "simulate", "--config", str(bad)]
+    r = subprocess.run(cmd, capture_output=True, text=True)
     assert r.returncode == 2
     assert r.stdout == ""
     assert r.stderr.strip().count("\n") == 0 and "armature.m must be > 0" in r.stderr
