@@ -59,10 +59,11 @@ DEFAULT_PARAMS = ("K_w", "lambda")
 NUISANCE_STARTS = ("x0", "theta0")
 DEFAULT_START_SIGMA = (0.1e-3, 0.1 * DEG)  # prior sigma of (x0 [m], theta0 [rad])
 NUISANCE_KR = "contact.k_r"  # rear contact stiffness (M4): M9 says 1e6 N/m, jaxrail's default is 2e6
-# log-normal prior of k_r: median [N/m] and sigma of ln k_r. The median is the
-# geometric mean of M9's 1e6 and jaxrail's 2e6 (docs/model_notes.md), the
-# sigma puts each of them exactly 1 sigma away (ln 2 / 2 = 0.347, a factor 1.41)
-DEFAULT_KR_PRIOR = (math.sqrt(2.0) * 1e6, 0.5 * math.log(2.0))
+# log-normal prior of k_r: median [N/m] and sigma of ln k_r. The median is
+# MODEL.md M9's 1e6 (the specification, and the k_r of data made from it); the
+# sigma (ln 2 / 2 = 0.347) puts jaxrail's simulator default 2e6, the reference
+# arm's geometric value (docs/model_notes.md), 2 sigma away
+DEFAULT_KR_PRIOR = (1e6, 0.5 * math.log(2.0))
 FIT_RTOL, FIT_ATOL = 1e-7, 1e-9  # solver tolerances of the fit (arrivals to ~1 ns, current to ~0.05 A)
 CURRENT_WINDOW = 0.98  # current samples up to this fraction of the last measured arrival
 DEFAULT_SCAN = tuple(np.linspace(-2.0, 2.0, 7))  # log offsets of K_w for the scan: x0.14 .. x7.4

@@ -80,7 +80,7 @@ def test_values_round_trip_and_setting():
     np.testing.assert_allclose(problem.theta(values), theta, rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(values[:3], [0.05 * np.exp(0.3), 0.01 * np.exp(-0.2), 11e3 * np.exp(0.01)])
     np.testing.assert_allclose(values[3:5], [1e-4 + 0.5e-4, np.radians(0.1) - np.radians(0.1)], atol=1e-18)
-    np.testing.assert_allclose(values[5], np.sqrt(2.0) * 1e6 * np.exp(0.7))  # k_r: theta 0 at the prior's median
+    np.testing.assert_allclose(values[5], 1e6 * np.exp(0.7))  # k_r: theta 0 at the prior's median (M9: 1e6)
     p, s = problem.model(theta)
     assert float(p.wear.K_w) == pytest.approx(float(values[0]))
     assert float(p.friction.lam) == pytest.approx(float(values[1]))
@@ -222,7 +222,7 @@ def test_cli_fit_json_profile_and_plot(cli_fit):
     reason="known limitation (docs/fitting.md): along the K_w-lambda valley the Laplace standard error of lambda "
     "is not a calibrated 3-sigma bound; on this file (k_r known) the fit slides to K_w 0.0068 (truth 0.075) and "
     "lambda is 3.05 se off (2.84 before the crowbar-step solver change); four other noise seeds give |z| < 0.25. "
-    "The default fit (k_r prior) ends at K_w 0.0070, lambda +39% and 2.98 se off: inside 3 by a hair, no better",
+    "With the k_r prior of median 1.41e6 the fit ended at K_w 0.0070, lambda +39% and 2.98 se off: no better",
 )
 def test_cli_fit_estimates_within_three_standard_errors(cli_fit, files):
     result = json.loads(cli_fit[0])
@@ -260,7 +260,8 @@ def test_cli_k_r_nuisance_and_held(files, tmp_path):
     assert set(default["nuisance"]) == {"x0", "theta0", "k_r"} and set(default["correlation"]["K_w"]) >= {"k_r"}
     kr = default["nuisance"]["k_r"]
     assert kr["estimate"] == default["estimates"]["k_r"] and kr["std_error"] == default["std_errors"]["k_r"] > 0
-    assert kr["prior"] == {"median": pytest.approx(np.sqrt(2.0) * 1e6), "sigma_log": pytest.approx(np.log(2.0) / 2)}
+    # MODEL.md M9's k_r at the median, jaxrail's 2e6 two sigma away
+    assert kr["prior"] == {"median": pytest.approx(1e6), "sigma_log": pytest.approx(np.log(2.0) / 2)}
     assert 0 < kr["std_error_relative"] <= np.log(2.0) / 2 * (1 + 1e-9)  # the data can only narrow the prior
 
     class Args:

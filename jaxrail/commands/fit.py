@@ -24,18 +24,20 @@ fitted too as a nuisance with a Gaussian prior centred on the scenario's start
 understates the uncertainty of K_w when the start is not known.
 
 The rear contact stiffness contact.k_r (MODEL.md M4) is in doubt: M9 gives
-1e6 N/m, jaxrail's default is 2e6 (docs/model_notes.md), and a fit at the
-wrong one puts K_w off by a factor ~5. So by default (--kr prior) k_r is a
-nuisance parameter too, with a log-normal prior of median and sigma of ln k_r
---kr-prior (1.414e6 N/m, 0.347: 1e6 and 2e6 each 1 sigma away); the fit
-starts at the median and ignores the scenario's k_r. --kr known holds k_r at
-the scenario's value; a k_r given by --set contact.k_r=... or in the --config
-file means --kr known unless --kr prior is said. The k_r estimate and its
+1e6 N/m, jaxrail's simulator default is 2e6 (docs/model_notes.md), and a fit
+at the wrong one puts K_w off by a factor ~5. So by default (--kr prior) k_r
+is a nuisance parameter too, with a log-normal prior of median and sigma of
+ln k_r --kr-prior (1e6 N/m, M9's value, and 0.347: 2e6 is 2 sigma away); the
+fit starts at the median and ignores the scenario's k_r. --kr known holds k_r
+at the scenario's value; a k_r given by --set contact.k_r=... or in the
+--config file means --kr known unless --kr prior is said. Data that jaxrail
+synth made from an example carry its k_r = 2e6: fit them with --kr known. The k_r estimate and its
 standard error are in the JSON's "nuisance" (with x0, theta0 and each prior).
 K_w,lambda,contact.k_r in --params with --kr known fits k_r without a prior.
 
 The loss is nearly flat along a K_w-lambda valley: the fit first scans K_w (--scan) and
-reports the profile-likelihood intervals of K_w beside the Laplace errors.
+reports the profile-likelihood intervals of K_w beside the Laplace errors. The
+diagnostics do not pin K_w to better than a factor ~1.4-3 (docs/fitting.md).
 
 --json prints one object: estimates, std_errors (SI, Laplace), std_errors_relative,
 correlation (all of every fitted parameter, nuisance ones included), nuisance
@@ -71,7 +73,7 @@ def _positive_pair(form: str, example: str, what: str):
 
 
 _sigma_pair = _positive_pair("X0_MM,THETA0_DEG", "0.1,0.1", "both sigmas")
-_kr_prior = _positive_pair("MEDIAN,SIGMA_LN", "1.414e6,0.347", "median and sigma")
+_kr_prior = _positive_pair("MEDIAN,SIGMA_LN", "1e6,0.347", "median and sigma")
 
 
 def kr_mode(args) -> str:
@@ -113,7 +115,7 @@ def register(sub) -> None:
         type=_kr_prior,
         default=None,
         metavar="MEDIAN,SIGMA_LN",
-        help="log-normal prior of k_r: median [N/m], sigma of ln k_r (1.414e6,0.347)",
+        help="log-normal prior of k_r: median [N/m], sigma of ln k_r (1e6,0.347)",
     )
     p.add_argument("--current-noise", type=positive_float, default=2e3, metavar="A", help="current sigma [A] (2000)")
     p.add_argument("--arrival-noise", type=positive_float, default=0.5e-6, metavar="S", help="arrival sigma [s] (5e-7)")
