@@ -3,6 +3,7 @@
 
     python experiments/fit_independent.py [--truths A,B] [--seeds 0,1] [--ways default,kr1e6,known,kr2e6] [--out DIR]
     python experiments/fit_independent.py --table [--ways default,kr1e6]   # the stored fits as a markdown table
+    python experiments/fit_independent.py --truth-local [--seeds ..]      # the kr1e6 problem started at the truth
 
 The data come from benchmarks/baselines/model_numpy.py (NumPy/SciPy, written
 separately from jaxrail) at MODEL.md M9 values, including contact.k_r = 1e6 N/m
@@ -18,7 +19,10 @@ DIR/<truth>/seed<k>/, and each is fitted by `jaxrail fit --example 4 --json`
 (run in-process through jaxrail.cli.main, so the compiled code is reused):
 
 - default: `jaxrail fit --example 4 --current .. --bdot ..` (start and k_r as
-  nuisance parameters with priors, k_r's log-normal around 1.41e6 N/m);
+  nuisance parameters with priors, k_r's log-normal with median M9's 1e6 N/m);
+- kr_mid:  `--kr-prior 1.414e6,0.347` (k_r's prior with median 1.41e6 N/m, the
+  geometric mean of 1e6 and 2e6: the default before; its rows were written
+  as "default" and are relabelled "kr_mid" on loading);
 - kr2e6:   `--kr known` (k_r held at jaxrail's 2e6, start as nuisance: the
   default fit before k_r became a nuisance parameter; rows made before that
   change were written as "default" and are relabelled "kr2e6" on loading);
@@ -66,6 +70,7 @@ WAYS = {
     "kr2e6": ["--kr", "known"],
     "kr1e6": ["--set", "contact.k_r=1e6"],
     "known": ["--set", "contact.k_r=1e6", "--starts", "known"],
+    "kr_mid": ["--kr-prior", "1.414e6,0.347"],
 }
 
 
@@ -157,8 +162,8 @@ def make_data(truth_name: str, seeds, out: Path) -> dict:
         )
         note = f"model_numpy (independent), No.04 start, k_r 1e6, {TRUTHS[truth_name]}, seed {seed}"
         files[seed] = (str(write_current(cur, d / "current.csv", note)), str(write_arrivals(arr, d / "bdot.csv", note)))
-    info = {"truth": TRUTHS[truth_name], "rtol": 1e-10, "atol": atol, "exit_time_s": t_exit, "arrivals_clean_s": arr_clean.tolist(),
-            "positions_m": positions.tolist(), "solver_check": check}
+    info = {"truth": TRUTHS[truth_name], "rtol": 1e-10, "atol": atol, "exit_time_s": t_exit,
+            "arrivals_clean_s": arr_clean.tolist(), "positions_m": positions.tolist(), "solver_check": check}
     return info, files
 
 
@@ -170,6 +175,25 @@ def run_fit(current: str, bdot: str, way: str) -> dict:
     if rc:
         raise RuntimeError(f"jaxrail {' '.join(argv)} exited {rc}")
     return json.loads(buf.getvalue())
+
+
+def truth_local(current: str, bdot: str, truth: dict) -> dict:
+    """The `kr1e6` fit's problem (k_r held at the data's 1e6, the start as
+    nuisance) started at the truth, without the scan: the loss at the truth
+    and the local minimum nearest it, to tell a global minimum away from the
+    truth (noise) from a search that missed the truth's."""
+    import jax.numpy as jnp
+
+    from jaxrail import fit
+    from jaxrail.config import load_scenario
+    from jaxrail.diagnostics import load_arrivals, load_current
+
+    sc = load_scenario(example=4, overrides=[{"contact": {"k_r": 1e6}}])
+    data = fit.Measurements.from_records(load_current(current), load_arrivals(bdot), CURRENT_NOISE, ARRIVAL_NOISE)
+    problem = fit.make_problem(sc, data, k_r="known")
+    theta = problem.theta(jnp.array([truth["K_w"], truth["lambda"], float(sc.start.x0), float(sc.start.theta0)]))
+    r = fit.fit(problem, theta, progress=False, uncertainty="none", scan=None)
+    return {"loss_at_truth": float(fit.loss_jit(theta, problem)), "loss": r.loss, "estimates": r.estimates}
 
 
 def _g(x, digits=4):
@@ -241,14 +265,17 @@ def main(argv=None):
     ap.add_argument("--ways", default=",".join(WAYS))
     ap.add_argument("--out", default="out/fit_independent")
     ap.add_argument("--table", action="store_true", help="print stored fits of --ways, --seeds as tables; no fit")
+    ap.add_argument("--truth-local", action="store_true", help="the kr1e6 problem started at the truth; no CLI fit")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "fit_independent.json"
     results = json.loads(path.read_text()) if path.exists() else {"data": {}, "fits": []}
-    for f in results["fits"]:
+    for f in results["fits"]:  # rows of former defaults, by what they fitted
         if f["way"] == "default" and "kr" not in f:  # made before k_r became a nuisance parameter
             f.update(way="kr2e6", kr="known (2e6, the default then)")
+        elif f["way"] == "default" and f["nuisance"]["k_r"]["prior"]["median"] > 1.4e6:  # median 1.41e6 then
+            f["way"] = "kr_mid"
     if args.table:
         seeds = {int(k) for k in args.seeds.split(",")}
         print(table({"fits": [f for f in results["fits"] if f["seed"] in seeds]}, args.ways.split(",")))
@@ -262,6 +289,13 @@ def main(argv=None):
             results["data"][truth_name] = info
             files.update(made)
         for seed in seeds:
+            if args.truth_local:
+                r = truth_local(*files[seed], TRUTHS[truth_name])
+                results.setdefault("truth_local", {})[f"{truth_name}/seed{seed}"] = r
+                write_csv_atomic(path, json.dumps(results, indent=1) + "\n")
+                log(f"{truth_name} seed {seed} from the truth: loss there {r['loss_at_truth']:.2f}, local minimum "
+                    f"{r['loss']:.2f} at K_w {r['estimates']['K_w']:.4g}, lambda {r['estimates']['lambda']:.4g}")
+                continue
             for way in args.ways.split(","):
                 r = run_fit(*files[seed], way)
                 row = {"truth_name": truth_name, "seed": seed, "way": way, "command_extra": WAYS[way]}

@@ -1,6 +1,7 @@
 """Identifiability and recovery study of the K_w, lambda fit (docs/fitting.md).
 
-    python experiments/fit_study.py [--sections sens,valley,recover,refits,profile,cost,raw] [--seeds 3] [--out DIR]
+    python experiments/fit_study.py [--sections sens,valley,asimov,recover,refits,profile,cost,raw,optax]
+                                    [--seeds 3] [--truths A,B] [--ways known,start_prior,default] [--out DIR]
 
 Sections (each appends its results to DIR/fit_study.json, written atomically):
 - valley:  noise-free: how close the best lambda at K_w x0.3 .. x2.2 comes
@@ -16,12 +17,19 @@ Sections (each appends its results to DIR/fit_study.json, written atomically):
 - refits:  Laplace standard errors against the scatter of refits of
            resampled noise (with and without resampling the start);
 - profile: the loss profile along K_w against the Laplace quadratic;
+- asimov:  noise-free data at M9's k_r = 1e6 (the truths of
+           fit_independent.py): the loss profile along K_w x0.3 .. x3 and
+           its 68% / 95% intervals, with the start and k_r known, the start
+           as nuisance, and both as nuisance (the default fit): how well
+           any estimator can do with these diagnostics;
 - cost:    wall time of a gradient (reverse, forward) against a forward solve;
-- raw:     the same fit from raw Rogowski and B-dot traces.
+- raw:     the same fit from raw Rogowski and B-dot traces;
+- optax:   Levenberg-Marquardt (optimistix) against Adam (optax) on the
+           same loss from the same start.
 
-All of it is of jaxrail's own synthetic data (k_r = 2e6 N/m), fitted with
-k_r known (`k_r="known"`, the fit's default before k_r became a nuisance
-parameter), as the numbers in docs/fitting.md were made.
+All of it but asimov is of jaxrail's own synthetic data (k_r = 2e6 N/m),
+fitted with k_r known (`k_r="known"`, the fit's default before k_r became a
+nuisance parameter), as the numbers in docs/fitting.md were made.
 """
 
 from __future__ import annotations
@@ -202,6 +210,52 @@ def section_valley(base) -> dict:
     return out
 
 
+ASIMOV_TRUTHS = {"Kw0.075_lam0.008": (0.075, 0.008), "Kw0.03_lam0.012": (0.03, 0.012)}  # fit_independent's
+ASIMOV_WAYS = {  # (starts, k_r) of fit.make_problem
+    "known": ("known", "known"),  # start and k_r as in the data
+    "start_prior": ("prior", "known"),  # start as nuisance, k_r as in the data
+    "default": ("prior", "prior"),  # the default fit: start and k_r as nuisance with their priors
+}
+
+
+def section_asimov(base, truths, ways) -> dict:
+    """What the diagnostics can say about K_w at best: noise-free data of a
+    truth at MODEL.md M9's k_r = 1e6 N/m (the data of fit_independent.py
+    without their noise), the profile of the loss along K_w (x0.3 .. x3,
+    the others refitted) and its 68% / 95% intervals. The noise-free
+    profile is the expected one of noisy data (the Asimov data set): its
+    intervals are the K_w ranges that the stated noise cannot tell from the
+    truth, whatever the estimator."""
+    out = {}
+    factors = np.exp(np.linspace(np.log(0.3), np.log(3.0), 15))
+    for name in truths:
+        K_w, lam = ASIMOV_TRUTHS[name]
+        truth = base.with_overrides({"contact": {"k_r": 1e6}, "wear": {"K_w": K_w}, "friction": {"lambda": lam}})
+        s = synth.synthesize(truth, current_noise=0.0, arrival_noise=0.0, n_probes=N_PROBES)
+        for way in ways:
+            starts, k_r = ASIMOV_WAYS[way]
+            problem = fit.make_problem(truth, measurements(s), starts=starts, k_r=k_r)
+            loss, lams = [], []
+            for f in factors:
+                r = fit.fit(problem.fix("K_w", K_w * f), None, progress=False, uncertainty="none", scan=None)
+                loss.append(r.loss)
+                lams.append(r.estimates["lambda"] / lam)
+                log(f"asimov {name} {way} K_w x{f:.3f}: loss {r.loss:.3f}, lambda x{lams[-1]:.4f}")
+            delta = np.asarray(loss) - min(0.0, min(loss))
+            intervals = {
+                key: dict(zip(("low", "high"), fit.profile_interval(factors, delta, level)))
+                for key, level in fit.PROFILE_LEVELS.items()
+            }
+            log(f"asimov {name} {way}: K_w 68% [x{intervals['68']['low']}, x{intervals['68']['high']}]")
+            out[f"{name}/{way}"] = {
+                "K_w_factor": factors.tolist(),
+                "loss": loss,
+                "lambda_factor": lams,
+                "intervals_K_w_factor": intervals,
+            }
+    return out
+
+
 def section_refits(base, n) -> dict:
     _, problem, r = one_fit(base, "perturbed", 0, "prior")
     res = {
@@ -248,6 +302,53 @@ def section_cost(base) -> dict:
     return out
 
 
+def section_optax(base, steps=300, learning_rate=0.05) -> dict:
+    """Levenberg-Marquardt (optimistix, forward-mode Jacobians) against a
+    first-order optimiser of optax (Adam on reverse-mode gradients of the
+    same loss) from the same start: jaxrail's synthetic data of the
+    perturbed truth, seed 0, start as nuisance, k_r known, no scan. Why the
+    fit uses optimistix: the loss is a least-squares one."""
+    import optax
+
+    s = synth.synthesize(base.with_overrides(TRUTHS["perturbed"]), n_probes=N_PROBES, seed=0)
+    problem = fit.make_problem(base, measurements(s), ("K_w", "lambda"), starts="prior", k_r="known")
+    theta0 = jnp.zeros(len(problem.refs))
+    fit.fit(problem, theta0, max_steps=2, progress=False, uncertainty="none", scan=None)  # compile
+    t0 = time.perf_counter()
+    lm = fit.fit(problem, theta0, progress=False, uncertainty="none", scan=None)
+    t_lm = time.perf_counter() - t0
+    fit.value_and_grad(theta0, problem)[0].block_until_ready()  # compile
+    opt = optax.adam(learning_rate)
+    theta, state, losses = theta0, opt.init(theta0), []
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        value, grad = fit.value_and_grad(theta, problem)
+        losses.append(float(value))
+        updates, state = opt.update(grad, state)
+        theta = optax.apply_updates(theta, updates)
+    t_adam = time.perf_counter() - t0
+    within = [k for k, v in enumerate(losses) if v <= lm.loss + 0.5]
+    out = {
+        "lm": {"loss": lm.loss, "steps": lm.iterations, "wall_s": t_lm, "estimates": lm.estimates},
+        "adam": {
+            "learning_rate": learning_rate,
+            "steps": steps,
+            "wall_s": t_adam,
+            "best_loss": min(losses),
+            "final_loss": losses[-1],
+            "first_step_within_0.5_of_lm": within[0] if within else None,
+            "losses": losses,
+            "estimates": dict(zip(problem.names, np.asarray(problem.values(theta)).tolist())),
+        },
+    }
+    log(
+        f"optax: LM loss {lm.loss:.2f} in {lm.iterations} steps, {t_lm:.0f} s; Adam best {min(losses):.2f}, "
+        f"final {losses[-1]:.2f} after {steps} steps, {t_adam:.0f} s, within 0.5 of LM at step "
+        f"{out['adam']['first_step_within_0.5_of_lm']}"
+    )
+    return out
+
+
 def section_raw(base) -> dict:
     truth = base.with_overrides(TRUTHS["perturbed"])
     s = synth.synthesize(truth, n_probes=N_PROBES, seed=5, raw=True)
@@ -284,6 +385,8 @@ def main(argv=None):
     ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--refits", type=int, default=16)
     ap.add_argument("--out", default="out/fit_study")
+    ap.add_argument("--truths", default=",".join(ASIMOV_TRUTHS), help="asimov: truths")
+    ap.add_argument("--ways", default=",".join(ASIMOV_WAYS), help="asimov: " + ", ".join(ASIMOV_WAYS))
     args = ap.parse_args(argv)
     enable_compilation_cache()
     path = Path(args.out) / "fit_study.json"
@@ -299,12 +402,16 @@ def main(argv=None):
             section_recover(base, args.seeds, out)
         elif name == "valley":
             out["valley"] = section_valley(base)
+        elif name == "asimov":
+            out.setdefault("asimov", {}).update(section_asimov(base, args.truths.split(","), args.ways.split(",")))
         elif name == "refits":
             out["refits"] = section_refits(base, args.refits)
         elif name == "profile":
             out["profile"] = section_profile(base)
         elif name == "cost":
             out["cost"] = section_cost(base)
+        elif name == "optax":
+            out["optax"] = section_optax(base)
         elif name == "raw":
             out["raw"] = section_raw(base)
         else:
