@@ -256,6 +256,43 @@ def section_asimov(base, truths, ways) -> dict:
     return out
 
 
+def plot_asimov(asimov: dict, path) -> None:
+    """The noise-free profiles of section_asimov, one panel a truth: profile
+    loss against K_w / truth, the 68% and 95% levels and the issue's +-35%."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from jaxrail.plotting import save_figure
+
+    truths = list(dict.fromkeys(k.split("/")[0] for k in asimov))
+    fig, axes = plt.subplots(1, len(truths), figsize=(5.5 * len(truths), 4.2), squeeze=False, sharey=True)
+    labels = {"known": "start, k_r known", "start_prior": "start nuisance", "default": "start, k_r nuisance (default)"}
+    for ax, name in zip(axes[0], truths):
+        for way, label in labels.items():
+            if f"{name}/{way}" in asimov:
+                row = asimov[f"{name}/{way}"]
+                ax.plot(row["K_w_factor"], row["loss"], "o-", ms=3, label=label)
+        ax.axvspan(0.65, 1.35, color="0.88", zorder=0, label="K_w within 35%")
+        for level, text in ((0.5, "68%"), (1.92, "95%")):
+            ax.axhline(level, color="0.4", lw=0.8, ls="--")
+            ax.text(2.9, level, text, ha="right", va="bottom", fontsize=8)
+        ax.set_xscale("log")
+        ticks = [0.3, 0.5, 0.65, 1.0, 1.35, 2.0, 3.0]
+        ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
+        ax.minorticks_off()
+        ax.set_ylim(0, 8)
+        ax.set_xlabel("K_w / truth")
+        K_w, lam = ASIMOV_TRUTHS[name]
+        ax.set_title(f"noise-free data: truth K_w {K_w:g}, lambda {lam:g}, k_r 1e6", fontsize=10)
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("profile loss above the truth's (half chi^2)")
+    axes[0, 0].legend(fontsize=8, loc="upper center")
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
 def section_refits(base, n) -> dict:
     _, problem, r = one_fit(base, "perturbed", 0, "prior")
     res = {
@@ -404,6 +441,7 @@ def main(argv=None):
             out["valley"] = section_valley(base)
         elif name == "asimov":
             out.setdefault("asimov", {}).update(section_asimov(base, args.truths.split(","), args.ways.split(",")))
+            plot_asimov(out["asimov"], Path(args.out) / "fit_asimov.png")
         elif name == "refits":
             out["refits"] = section_refits(base, args.refits)
         elif name == "profile":
