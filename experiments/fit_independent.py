@@ -1,7 +1,7 @@
 """Fits of data made by an independent implementation of MODEL.md (docs/fitting.md,
 "Data from an independent implementation").
 
-    python experiments/fit_independent.py [--truths A,B] [--seeds 0,1] [--ways default,kr1e6,known,kr2e6] [--out DIR]
+    python experiments/fit_independent.py [--truths A,B] [--seeds 0,1] [--ways default,kr_mid,kr1e6,known] [--out DIR]
     python experiments/fit_independent.py --table [--ways default,kr1e6]   # the stored fits as a markdown table
     python experiments/fit_independent.py --truth-local [--seeds ..]      # the kr1e6 problem started at the truth
 
