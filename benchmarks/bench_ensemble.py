@@ -100,7 +100,10 @@ def bench_engine(n: int, lanes: int, devices: int, repeat: int, fused: bool = Tr
     from jaxrail import engine
 
     params, starts = jax_batch(n)
-    run = lambda: jax.block_until_ready(engine.run_batch(params, starts, lanes=lanes, devices=devices, fused=fused))  # noqa: E731
+
+    def run():
+        return jax.block_until_ready(engine.run_batch(params, starts, lanes=lanes, devices=devices, fused=fused))
+
     t0 = time.perf_counter()
     run()
     first = time.perf_counter() - t0

@@ -203,9 +203,7 @@ class _Writer:
                 slice(s, e, st) for s, e, st in zip(p["start_indices"], p["limit_indices"], strides, strict=True)
             )
             return [a[idx]]
-        if name == "squeeze":
-            return [np.reshape(a, shape)]
-        if name == "reshape":
+        if name in ("squeeze", "reshape"):
             return [np.reshape(a, shape)]
         if name == "broadcast_in_dim":
             expanded = np.reshape(

@@ -31,8 +31,9 @@ ln k_r --kr-prior (1e6 N/m, M9's value, and 0.347: 2e6 is 2 sigma away); the
 fit starts at the median and ignores the scenario's k_r. --kr known holds k_r
 at the scenario's value; a k_r given by --set contact.k_r=... or in the
 --config file means --kr known unless --kr prior is said. Data that jaxrail
-synth made from an example carry its k_r = 2e6: fit them with --kr known. The k_r estimate and its
-standard error are in the JSON's "nuisance" (with x0, theta0 and each prior).
+synth made from an example carry its k_r = 2e6: fit them with --kr known.
+The k_r estimate and its standard error are in the JSON's "nuisance" (with
+x0, theta0 and each prior).
 K_w,lambda,contact.k_r in --params with --kr known fits k_r without a prior.
 
 The loss is nearly flat along a K_w-lambda valley: the fit first scans K_w (--scan) and
