@@ -62,3 +62,44 @@ def sin(x):
     s, c = _kernel_sin(r, z), _kernel_cos(z)
     value = jnp.where((quadrant == 0.0) | (quadrant == 2.0), s, c)
     return jnp.where(quadrant >= 2.0, -value, value)
+
+
+def sincos(x):
+    """(sin x, cos x) [-] of x [rad] from one argument reduction: the
+    polynomials of `sin`, each quadrant's pair chosen by selects. sin is
+    bit for bit `sin(x)`; cos is within 1 ulp of 1 of NumPy's for
+    |x| < 1e5 (tests/physics/test_roughness.py). Used by the rail
+    roughness of docs/model.md M8, whose modes need both."""
+    n = jnp.round(x * _INV_PIO2)
+    r = ((x - n * _PIO2_1) - n * _PIO2_2) - n * _PIO2_3
+    z = r * r
+    quadrant = n - 4.0 * jnp.floor(n * 0.25)
+    s, c = _kernel_sin(r, z), _kernel_cos(z)
+    even = (quadrant == 0.0) | (quadrant == 2.0)
+    sin_value = jnp.where(even, s, c)
+    sin_value = jnp.where(quadrant >= 2.0, -sin_value, sin_value)
+    cos_value = jnp.where(even, c, s)
+    cos_value = jnp.where((quadrant == 1.0) | (quadrant == 2.0), -cos_value, cos_value)
+    return sin_value, cos_value
+
+
+_LOG_ROOTS = 10  # square roots taken before the series: x^(1/1024)
+
+
+def log(x):
+    """ln x [-] for 1e-8 <= x <= 1e8 from square roots, a division and a
+    polynomial (operations the lane kernels write and vectorise; XLA-CPU's
+    own log would be a scalar library call there): y = x^(1/1024) by ten
+    square roots, then ln y = 2 atanh((y - 1)/(y + 1)) by its series to the
+    13th power, times 1024. Within 1e-12 of NumPy's log (absolute) over that
+    range, not correctly rounded: for quantities such as the log of a band's
+    wavelength ratio (docs/model.md M8, roughness modes), not for ln near 1
+    to full relative precision."""
+    y = x
+    for _ in range(_LOG_ROOTS):
+        y = jnp.sqrt(y)
+    t = (y - 1.0) / (y + 1.0)
+    t2 = t * t
+    inner = 1.0 / 7.0 + t2 * (1.0 / 9.0 + t2 * (1.0 / 11.0 + t2 / 13.0))
+    series = 1.0 + t2 * (1.0 / 3.0 + t2 * (1.0 / 5.0 + t2 * inner))
+    return (2.0 ** (_LOG_ROOTS + 1)) * (t * series)

@@ -18,7 +18,11 @@ def register(sub) -> None:
     p = sub.add_parser("simulate", help="run one launch", description=HELP, formatter_class=_raw())
     add_scenario_args(p)
     p.add_argument("--out", metavar="RUN.nc", help="write the trajectory (netCDF, units and config as attributes)")
-    p.add_argument("--plot", metavar="RUN.png", help="draw current, position and speed, x and theta against time")
+    p.add_argument(
+        "--plot",
+        metavar="RUN.png",
+        help="draw current, position and speed, x and theta against time (and the rails' profiles, M8)",
+    )
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object on stdout")
     p.set_defaults(run=run)
 
@@ -43,7 +47,7 @@ def run(args) -> int:
     if args.plot:
         from jaxrail.io.figures import plot_launch
 
-        plot_launch(solution, args.plot, title=scenario.name)
+        plot_launch(solution, args.plot, title=scenario.name, params=scenario.params)
     if args.json:
         print_json(summary)
     else:

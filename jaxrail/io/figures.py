@@ -37,12 +37,53 @@ def save_figure(fig, path: str | Path, dpi: int = 110, colors: int | None = None
     return path
 
 
-def plot_launch(solution: Solution, path: str | Path, title: str = "") -> Path:
+def rail_profile_grid(params, n: int = 3001):
+    """Axial positions Y [m] from the breech to the muzzle and the inward
+    displacements g_R(Y), g_L(Y) [m] of the rails there (docs/model.md M8:
+    taper, hump and the drawn roughness profiles)."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxrail.physics import rails
+
+    Y = np.linspace(0.0, float(params.launcher.L_b), n)
+    g = jax.jit(jax.vmap(lambda y: jnp.stack(rails.rail_displacements((y,), params)[0])))(jnp.asarray(Y))
+    g = np.asarray(g)
+    return Y, g[:, 0], g[:, 1]
+
+
+def _has_rail_geometry(params) -> bool:
+    return (
+        params.roughness.rails != "none"
+        or params.hump.rails != "none"
+        or float(np.max(np.abs(np.asarray(params.taper.Delta_d)))) > 0.0
+    )
+
+
+def plot_launch(solution: Solution, path: str | Path, title: str = "", params=None) -> Path:
     """Current; axial position and speed; lateral position x; rotation theta;
-    all against time [ms]."""
+    all against time [ms]. Given the launch's `params` with a rail geometry
+    (a taper, a hump or rough rails, M8), a bottom panel draws the inward
+    displacement of each rail along the barrel, the drawn roughness profiles
+    included."""
     t = np.asarray(solution.ts) * 1e3
     s = solution.states
-    fig, axes = plt.subplots(2, 2, figsize=(10, 7), sharex=True)
+    if params is not None and _has_rail_geometry(params):
+        fig = plt.figure(figsize=(10, 10))
+        grid = fig.add_gridspec(3, 2)
+        axes = np.array([[fig.add_subplot(grid[r, c]) for c in range(2)] for r in range(2)])
+        for ax in axes[0]:
+            ax.sharex(axes[1, 0])
+        Y, g_R, g_L = rail_profile_grid(params)
+        ax = fig.add_subplot(grid[2, :])
+        ax.plot(Y, g_R * 1e6, color="C3", lw=0.8, label="right rail g_R")
+        ax.plot(Y, g_L * 1e6, color="C0", lw=0.8, label="left rail g_L")
+        ax.set_xlabel("axial position Y [m]")
+        ax.set_ylabel("inward displacement [um]")
+        ax.legend(loc="upper left", fontsize=8)
+        ax.grid(alpha=0.3)
+    else:
+        fig, axes = plt.subplots(2, 2, figsize=(10, 7), sharex=True)
     ax = axes[0, 0]
     ax.plot(t, np.asarray(s.current) / 1e3, color="C3")
     ax.set_ylabel("current i [kA]")

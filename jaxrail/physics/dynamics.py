@@ -77,8 +77,7 @@ def forces(t, z: Float[Array, " n"], params: Params) -> Forces:
 
     # M8: rail geometry at the front and rear contacts
     eta_f, eta_r = arm.eta_f, arm.eta_r
-    g_front = rails.inward_displacement(y + eta_f, params.hump, params.taper, lau)
-    g_rear = rails.inward_displacement(y + eta_r, params.hump, params.taper, lau)
+    g_front, g_rear = rails.rail_displacements((y + eta_f, y + eta_r), params)
 
     # M4: contacts; the interferences act only before the first motion
     Delta_f, Delta_r = contact.interferences(y, v_y, params.contact)

@@ -84,9 +84,9 @@ def front_gaps(z: Float[Array, " m"], params: Params) -> Float[Array, " 2"]:
     k = params.circuit.n_modules
     at = lambda name: z[index(k, name)]  # noqa: E731
     x, y, v_y, theta = at("x"), at("y"), at("v_y"), at("theta")
-    arm, lau = params.armature, params.launcher
+    arm = params.armature
     Delta_f, _ = contact.interferences(y, v_y, params.contact)
-    g_front = rails.inward_displacement(y + arm.eta_f, params.hump, params.taper, lau)
+    (g_front,) = rails.rail_displacements((y + arm.eta_f,), params)
     g_rear = (0.0, 0.0)
     d1, d2, _, _ = contact.compressions(
         x, fastmath.sin(theta), arm.eta_f, arm.eta_r, g_front, g_rear, at("W_1"), at("W_2"), Delta_f, 0.0

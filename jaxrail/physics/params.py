@@ -2,8 +2,9 @@
 
 Every physical number is a float64 leaf, so a batch of parameters can be
 vmapped and any of them differentiated without recompiling. Only switches that
-change the traced program are static fields: `Wear.enabled` and `Hump.rails`.
-All values are SI.
+change the traced program are static fields: `Wear.enabled`, `Hump.rails`
+and the roughness's form, mode count and the choice of its draws
+(`Roughness`; its draws themselves are leaves). All values are SI.
 
 Each field declares, once, what the scenario schema needs to know of it
 (`eqx.field(metadata=...)`): its unit, its validation rule and, where it
@@ -11,13 +12,15 @@ differs from the attribute, its TOML key (`Friction.lam` is `lambda`).
 `jaxrail.scenario.config` derives the schema, the defaults and the TOML
 writer from these declarations. Rules: "pos" (> 0), "nonneg" (>= 0), "real"
 (finite), "frac" (in [0, 1]), "times" (a non-decreasing list of times >= 0),
-"bool", or a tuple of allowed strings.
+"bool", "int_pos" (an integer > 0), "int_nonneg" (an integer >= 0), or a
+tuple of allowed strings.
 """
 
 from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 Scalar = Float[Array, ""]
@@ -168,9 +171,14 @@ class Rail(eqx.Module):
 
 
 class Taper(eqx.Module):
-    """Tapered bore (M8). Delta_d: inward shift of each rail at the muzzle [m]."""
+    """Tapered bore (M8). Delta_d: inward shift of each rail at the muzzle [m];
+    shape: the profile's curvature s [-], |s| <= 1 (0, the default, is M8's
+    straight taper Delta_d Y / L_b; s > 0 closes the bore faster near the
+    breech, s < 0 near the muzzle; the shift at the muzzle is Delta_d
+    whatever s)."""
 
     Delta_d: Scalar = _leaf(0.0, "m", "real")
+    shape: Scalar = _leaf(0.0, "-", "real")
 
 
 HUMP_RAILS = ("none", "right", "left", "both")
@@ -193,6 +201,75 @@ class Hump(eqx.Module):
             raise ValueError(f"hump.rails must be one of {HUMP_RAILS}, got {self.rails!r}")
 
 
+ROUGHNESS_RAILS = ("none", "right", "left", "both")
+ROUGHNESS_PSD = ("exponential", "gaussian")
+
+
+class Roughness(eqx.Module):
+    """Random rail irregularity, a stationary Gaussian profile of each rail
+    (M8; `jaxrail.physics.roughness`).
+
+    rms: sigma, the band-limited RMS of each rail's profile [m]; corr_length:
+    l of the correlation form [m]; wavelength_min, wavelength_max: the band
+    [m]; coherence: correlation coefficient of the two rails' profiles [-]
+    (0: independent); rails (static): which rails are rough ("none", the
+    default, traces no roughness at all); psd (static): the correlation form,
+    "exponential" (exp(-|s|/l)) or "gaussian" (exp(-s^2/l^2)); modes
+    (static): the number N of spectral modes; seed, launch (static): the
+    profile of a single launch is launch `launch` of an ensemble of seed
+    `seed`; per_launch (static): an ensemble draws each launch's own profile
+    from (its seed, the launch) (true, the default) or gives every launch
+    this one profile (false).
+
+    jitter (N,) and coef (4, N) are the draws of the profile (no TOML key):
+    drawn from (seed, launch) when not given, none when rails is "none".
+    """
+
+    rms: Scalar = _leaf(5e-6, "m", "nonneg")
+    corr_length: Scalar = _leaf(0.1, "m")
+    wavelength_min: Scalar = _leaf(0.02, "m")
+    wavelength_max: Scalar = _leaf(3.0, "m")
+    coherence: Scalar = _leaf(0.0, "-", "frac")
+    rails: str = _switch("none", ROUGHNESS_RAILS)
+    psd: str = _switch("exponential", ROUGHNESS_PSD)
+    modes: int = _switch(16, "int_pos")
+    seed: int = _switch(0, "int_nonneg")
+    launch: int = _switch(0, "int_nonneg")
+    per_launch: bool = _switch(True, "bool")
+    jitter: Float[Array, " N"] = eqx.field(default=None, converter=_f64)
+    coef: Float[Array, "4 N"] = eqx.field(default=None, converter=_f64)
+
+    def __init__(self, *, jitter=None, coef=None, **keys):
+        import dataclasses
+
+        for f in dataclasses.fields(self):
+            if f.name not in ("jitter", "coef"):
+                setattr(self, f.name, keys.pop(f.name, f.default))
+        if keys:
+            raise TypeError(f"Roughness got unknown keys {sorted(keys)}")
+        if self.rails not in ROUGHNESS_RAILS:
+            raise ValueError(f"roughness.rails must be one of {ROUGHNESS_RAILS}, got {self.rails!r}")
+        if jitter is None or coef is None:
+            if self.rails == "none":
+                jitter, coef = np.zeros((0,)), np.zeros((4, 0))
+            else:
+                from jaxrail.physics.roughness import draw_modes
+
+                jitter, coef = draw_modes(self.seed, [self.launch], self.modes)
+                jitter, coef = jitter[0], coef[0]
+        self.jitter, self.coef = jitter, coef
+
+    def __check_init__(self):
+        if self.psd not in ROUGHNESS_PSD:
+            raise ValueError(f"roughness.psd must be one of {ROUGHNESS_PSD}, got {self.psd!r}")
+        modes = 0 if self.rails == "none" else self.modes
+        if self.jitter.shape[-1:] != (modes,) or self.coef.shape[-2:] != (4, modes):
+            raise ValueError(
+                f"roughness draws of shape {self.jitter.shape}, {self.coef.shape} for {modes} modes "
+                f"(rails {self.rails!r})"
+            )
+
+
 class Params(eqx.Module):
     """All model parameters (M9). Defaults are docs/model.md's reference launcher."""
 
@@ -205,6 +282,7 @@ class Params(eqx.Module):
     rail: Rail = Rail()
     taper: Taper = Taper()
     hump: Hump = Hump()
+    roughness: Roughness = Roughness()
 
 
 class Start(eqx.Module):

@@ -45,6 +45,9 @@ class SolverOptions:
     n_save: int = _option(2001, "-", "int_pos")
 
 
+# The static keys of [roughness] (switches and the choice of its draws)
+ROUGHNESS_STATIC = ("rails", "psd", "modes", "seed", "launch", "per_launch")
+
 # Each section of a scenario file and the class whose fields declare its keys
 SECTIONS: dict[str, type] = {f.name: type(f.default) for f in dataclasses.fields(P.Params)}
 SECTIONS.update(start=P.Start, solver=SolverOptions)
@@ -58,7 +61,7 @@ def _declared(cls) -> dict[str, dataclasses.Field]:
 
 # (unit, rule) per key of every section, derived from the fields' declarations
 # (`jaxrail.physics.params`): rules pos (> 0), nonneg (>= 0), real (finite),
-# frac (0..1), times (>= 0, non-decreasing list), bool, int_pos, or a tuple of
+# frac (0..1), times (>= 0, non-decreasing list), bool, int_pos, int_nonneg, or a tuple of
 # allowed strings. Circuit keys other than t_trigger take a scalar or a list of K.
 SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
     section: {key: (f.metadata["unit"], f.metadata["rule"]) for key, f in _declared(cls).items()}
@@ -130,6 +133,10 @@ def _check(section: str, key: str, value, factor: float):
         if not (isinstance(value, int) and not isinstance(value, bool)) or value <= 0:
             raise ConfigError(f"{name} must be a positive integer, got {value!r}")
         return value
+    if rule == "int_nonneg":
+        if not (isinstance(value, int) and not isinstance(value, bool)) or value < 0:
+            raise ConfigError(f"{name} must be a non-negative integer, got {value!r}")
+        return value
     is_list = isinstance(value, list)
     if is_list and not (section == "circuit"):
         raise ConfigError(f"{name} must be a number, got a list")
@@ -195,6 +202,11 @@ def _check_consistency(cfg: dict) -> None:
         raise ConfigError("armature.eps must be smaller than armature.a (front contact ahead of the mass centre)")
     if abs(cfg["taper"]["Delta_d"]) >= cfg["launcher"]["d0"]:
         raise ConfigError("taper.Delta_d must be smaller than launcher.d0 in magnitude")
+    if abs(cfg["taper"]["shape"]) > 1.0:
+        raise ConfigError("taper.shape must lie in [-1, 1] (else the taper is not monotone)")
+    rough = cfg["roughness"]
+    if rough["wavelength_min"] >= rough["wavelength_max"]:
+        raise ConfigError("roughness.wavelength_min must be smaller than roughness.wavelength_max")
 
 
 def parse_override(text: str) -> dict:
@@ -252,6 +264,7 @@ class Scenario:
             rail=build(P.Rail, "rail"),
             taper=build(P.Taper, "taper"),
             hump=build(P.Hump, "hump", rails=c["hump"]["rails"]),
+            roughness=build(P.Roughness, "roughness", **{k: c["roughness"][k] for k in ROUGHNESS_STATIC}),
         )
 
     @property

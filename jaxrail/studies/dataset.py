@@ -52,13 +52,16 @@ def ensemble_dataset(spec: EnsembleSpec, n: int, inputs: dict, outputs: dict, sp
     from jaxrail.scenario.config import SCHEMA
 
     data = {}
+    from jaxrail.studies.sampling import ROUGHNESS_DRAWS
+
     for name, values in inputs.items():
         section, key = name.split(".")
         varied = any(d.name == name for d in spec.distributions)
+        unit = SCHEMA[section][key][0] if key in SCHEMA[section] else "1"  # the roughness draws (M8)
         data[input_variable(name)] = (
-            "launch",
+            ("launch", *ROUGHNESS_DRAWS.get(name, ())),
             values,
-            {"units": SCHEMA[section][key][0], "key": name, "varied": int(varied)},
+            {"units": unit, "key": name, "varied": int(varied)},
         )
     extra_units = {f"gouge_{k}": u for k, u in ONSET_UNITS.items()}
     for name, values in outputs.items():

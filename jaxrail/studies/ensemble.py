@@ -148,13 +148,16 @@ def flatten_outputs(out, prefix: str = "") -> dict[str, np.ndarray]:
 
 
 def _idle(params, starts, pad):
-    """Padding lanes: capacitors uncharged and a centred start, so nothing
-    moves and the solver strides to t_max in a few steps (results dropped)."""
+    """Padding lanes: capacitors uncharged, smooth rails and a centred
+    start, so nothing moves and the solver strides to t_max in a few steps
+    (results dropped)."""
     import equinox as eqx
     import jax.numpy as jnp
 
     mask = jnp.asarray(pad)
     params = eqx.tree_at(lambda p: p.circuit.U0, params, jnp.where(mask[:, None], 0.0, params.circuit.U0))
+    # smooth rails too: a rough profile would rattle a resting armature between its contacts to t_max
+    params = eqx.tree_at(lambda p: p.roughness.rms, params, jnp.where(mask, 0.0, params.roughness.rms))
     zero = lambda x: jnp.where(mask, 0.0, x)  # noqa: E731
     starts = eqx.tree_at(
         lambda s: (s.x0, s.theta0, s.v_x0, s.omega0), starts, tuple(zero(getattr(starts, k)) for k in START_KEYS)

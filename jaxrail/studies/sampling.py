@@ -108,7 +108,7 @@ def parse_distribution(text: str) -> Distribution:
     if (section, key) in _NOT_VARIABLE:
         raise ConfigError(f"--vary {path}: cannot be varied per launch ({_NOT_VARIABLE[section, key]})")
     rule = SCHEMA[section][key][1]
-    if isinstance(rule, tuple) or rule in ("bool", "int_pos"):
+    if isinstance(rule, tuple) or rule in ("bool", "int_pos", "int_nonneg"):
         raise ConfigError(f"--vary {path}: not a real-valued key")
 
     m = _SPEC.match(rhs)
@@ -205,7 +205,17 @@ def sample_inputs(distributions, seed: int, indices) -> dict[str, np.ndarray]:
 
 
 # Keys that enter the scenario's cross-key checks (config._check_consistency).
-_CROSS_CHECKED = {"friction.mu_s", "friction.mu_d", "armature.eps", "armature.a", "taper.Delta_d", "launcher.d0"}
+_CROSS_CHECKED = {
+    "friction.mu_s",
+    "friction.mu_d",
+    "armature.eps",
+    "armature.a",
+    "taper.Delta_d",
+    "taper.shape",
+    "launcher.d0",
+    "roughness.wavelength_min",
+    "roughness.wavelength_max",
+}
 
 
 def validate_inputs(scenario: Scenario, inputs: dict[str, np.ndarray], indices=None) -> None:
@@ -243,6 +253,33 @@ def validate_inputs(scenario: Scenario, inputs: dict[str, np.ndarray], indices=N
             check(update, a)
 
 
+# The per-launch draws of the rail roughness (docs/model.md M8): leaves of
+# `Params.roughness` without a TOML key, and the dimensions they have beside
+# `launch` in the results file.
+ROUGHNESS_DRAWS = {"roughness.jitter": ("roughness_mode",), "roughness.coef": ("roughness_coef", "roughness_mode")}
+
+
+def roughness_inputs(scenario: Scenario, seed: int, indices) -> dict[str, np.ndarray]:
+    """The roughness draws of the launches `indices` ({} without roughness):
+    `roughness.jitter` (len, N) and `roughness.coef` (len, 4, N), launch j's
+    from (seed, j) as every other input, or with `roughness.per_launch`
+    false every launch's from (roughness.seed, roughness.launch)
+    (`jaxrail.physics.roughness.draw_modes`)."""
+    from jaxrail.physics.roughness import draw_modes
+
+    rough = scenario.config["roughness"]
+    if rough["rails"] == "none":
+        return {}
+    indices = np.asarray(indices)
+    if rough["per_launch"]:
+        jitter, coef = draw_modes(seed, indices, rough["modes"])
+    else:
+        jitter, coef = draw_modes(rough["seed"], [rough["launch"]], rough["modes"])
+        jitter = np.repeat(jitter, indices.size, axis=0)
+        coef = np.repeat(coef, indices.size, axis=0)
+    return {"roughness.jitter": jitter, "roughness.coef": coef}
+
+
 def apply_inputs(params, start, inputs: dict[str, np.ndarray]):
     """Batched (Params, Start) for the launches whose SI `inputs` are given
     ({name: array (b,)}): every leaf broadcast to (b, ...), the varied ones set.
@@ -256,8 +293,11 @@ def apply_inputs(params, start, inputs: dict[str, np.ndarray]):
     params, start = broadcast_batch(params, b), broadcast_batch(start, b)
     for name, values in inputs.items():
         section, key = name.split(".")
-        field = field_name(section, key)
         v = jnp.asarray(values, dtype=jnp.float64)
+        if name in ROUGHNESS_DRAWS:  # a leaf per launch of its own shape
+            params = eqx.tree_at(lambda p, k=key: getattr(p.roughness, k), params, v)
+            continue
+        field = field_name(section, key)
         if section == "start":
             start = eqx.tree_at(lambda s, f=field: getattr(s, f), start, v)
         else:

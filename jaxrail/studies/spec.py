@@ -20,7 +20,7 @@ import numpy as np
 from jaxrail.physics.gouging import Thresholds
 from jaxrail.scenario.config import Scenario
 from jaxrail.solve.engine import DEFAULT_LANES
-from jaxrail.studies.sampling import START_KEYS, Distribution, check_seed, sample_inputs
+from jaxrail.studies.sampling import START_KEYS, Distribution, check_seed, roughness_inputs, sample_inputs
 
 FORMAT_VERSION = 1
 
@@ -110,12 +110,15 @@ class EnsembleSpec:
 
     def inputs(self, indices) -> dict[str, np.ndarray]:
         """SI inputs of the launches `indices`: every start key (drawn or the
-        scenario's) and every varied parameter, {section.key: (len,)}."""
+        scenario's) and every varied parameter, {section.key: (len,)}; with
+        rail roughness (M8) its draws too, `roughness.jitter` (len, N) and
+        `roughness.coef` (len, 4, N) (`sampling.roughness_inputs`)."""
         indices = np.asarray(indices)
         drawn = sample_inputs(self.distributions, self.seed, indices)
         start = self.scenario.config["start"]
         out = {f"start.{k}": np.full(indices.shape, float(start[k])) for k in START_KEYS}
         out.update(drawn)
+        out.update(roughness_inputs(self.scenario, self.seed, indices))
         return out
 
 
