@@ -101,6 +101,7 @@ def predict(
         t_max=t_max,
         max_steps=max_steps,
         adjoint=adjoint,
+        split_at_breakaway=True,
     )
     exit_time, z1 = sol.ts[-1], sol.ys[-1]
     current = jnp.sum(sol.ys[:-1, k : 2 * k], axis=-1)
