@@ -20,13 +20,27 @@ from jaxrail.physics.state import State, index, initial_state
 from jaxrail.solve.results import Solution, Summary, result_code
 from jaxrail.solve.step_control import step_controller
 
+# The muzzle root find (M6), the one place `simulate` and the ensemble engine
+# read it from. Newton stops when its last step in t is below
+# MUZZLE_ATOL + MUZZLE_RTOL |t| [s] and the event function below is below
+# MUZZLE_ATOL. That function is (y - L_b) / L_b, the distance to the muzzle
+# as a fraction of the barrel, so the tolerance on it is relative to the
+# scale of what it compares: float64 resolves y near L_b only to its spacing,
+# 2.2e-16 L_b at best, 1.8e-15 m near 12 m (an absolute 1e-15 m could not be
+# met there, so launches that reached the muzzle were reported failed). 1e-14
+# of L_b is 45 to 90 times that spacing, and the exit time it leaves, 1e-14
+# L_b / v, is far inside the solver's error.
+MUZZLE_RTOL = 1e-12
+MUZZLE_ATOL = 1e-14
+
 
 def muzzle_event(params: Params) -> diffrax.Event:
-    """Terminal event at y = L_b, located by Newton's method (M6)."""
+    """Terminal event at y = L_b, located by Newton's method on (y - L_b) / L_b
+    (M6; tolerances `MUZZLE_RTOL`, `MUZZLE_ATOL`)."""
     iy = index(params.circuit.n_modules, "y")
     return diffrax.Event(
-        lambda t, y, args, **kwargs: y[iy] - args.launcher.L_b,
-        root_finder=optx.Newton(rtol=1e-12, atol=1e-15),
+        lambda t, y, args, **kwargs: (y[iy] - args.launcher.L_b) / args.launcher.L_b,
+        root_finder=optx.Newton(rtol=MUZZLE_RTOL, atol=MUZZLE_ATOL),
     )
 
 

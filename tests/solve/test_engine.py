@@ -252,6 +252,26 @@ def test_max_steps_flags_each_launch(batch):
     assert codes[UNCHARGED_LAUNCH] in (ResultCode.NO_EXIT, ResultCode.MAX_STEPS)
 
 
+def test_long_barrels_reach_the_muzzle(batch):
+    """The engine locates the muzzle with simulate's root find (M6), on a
+    tolerance relative to L_b: barrels from 0.5 to 30 m (12 m among them,
+    issue 14) all reach it, at exit times that grow with the barrel, and
+    agree with simulate within solver error."""
+    params, starts = batch
+    good = jnp.asarray([i for i in range(N) if i not in (NAN_LAUNCH, UNCHARGED_LAUNCH)])
+    params, starts = take(params, good), take(starts, good)
+    barrels = np.sort(np.concatenate([np.geomspace(0.5, 30.0, len(good) - 1), [12.0]]))
+    params = eqx.tree_at(lambda p: p.launcher.L_b, params, jnp.asarray(barrels))
+    res = engine.run_batch(params, starts, lanes=8, devices=1, t_max=0.02).summary
+    np.testing.assert_array_equal(np.asarray(res.result), ResultCode.MUZZLE)
+    assert np.all(np.diff(np.asarray(res.exit_time)) > 0)
+    for i in (int(np.argmax(barrels == 12.0)), len(barrels) - 1):
+        sim = simulate(take(params, i), take(starts, i), t_max=jnp.asarray(0.02), n_save=3).summary
+        assert int(sim.result) == ResultCode.MUZZLE
+        assert float(res.exit_time[i]) == pytest.approx(float(sim.exit_time), rel=1e-5)
+        assert float(res.muzzle_velocity[i]) == pytest.approx(float(sim.muzzle_velocity), rel=1e-5)
+
+
 def test_two_devices_change_no_result(runs, tmp_path):
     """The batch shared by two host devices (shard_map) gives the same bits."""
     out = tmp_path / "two.npz"

@@ -143,6 +143,30 @@ def test_failures_come_back_as_codes(no04):
     assert int(jaxrail.simulate(bad, no04.start, t_max=t_max).summary.result) == jaxrail.ResultCode.FAILED
 
 
+# barrels from 0.5 to 30 m, 12 m (issue 14: reported failed with an absolute
+# 1e-15 m tolerance, below float64's spacing there) and both sides of 8 and 16 m
+LONG_BARRELS = (0.5, 1.0, 2.0, 5.0, 8 - 1e-9, 8 + 1e-9, 10.0, 12.0, 14.0, 16 - 1e-9, 16 + 1e-9, 20.0, 25.0, 30.0)
+
+
+def test_long_barrels_reach_the_muzzle(no04):
+    """The muzzle root find (M6) stops on a tolerance relative to L_b: every
+    barrel from 0.5 to 30 m is reported reaching the muzzle, with the exit
+    state at y = L_b to a few ulp and the speed still rising with L_b."""
+    from jaxrail.solve.launch import MUZZLE_ATOL
+
+    assert MUZZLE_ATOL >= 10 * np.finfo(float).eps  # a relative tolerance float64 can meet
+    t_max = jnp.asarray(0.02)  # arrays: one compilation for every barrel
+    speeds = []
+    for L_b in LONG_BARRELS:
+        p = eqx.tree_at(lambda p: p.launcher.L_b, no04.params, jnp.asarray(L_b))
+        sol = jaxrail.simulate(p, no04.start, t_max=t_max, n_save=3)
+        assert int(sol.summary.result) == jaxrail.ResultCode.MUZZLE, L_b
+        assert abs(float(sol.states.y[-1]) - L_b) <= 4 * np.finfo(float).eps * L_b, L_b
+        assert float(sol.summary.exit_time) < 0.02
+        speeds.append(float(sol.summary.muzzle_velocity))
+    assert np.all(np.diff(speeds) > 0)
+
+
 def test_reference_launch_matches_model_md():
     """M9: the centred reference launch peaks near 520 kA, leaves after about
     3.5 ms near 1.75 km/s."""
