@@ -53,6 +53,56 @@ def nonneg_int(text: str) -> int:
     return _int_at_least(text, 0, "a non-negative integer")
 
 
+def fraction(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1], got {text!r}") from None
+    if not 0 <= v <= 1:
+        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1], got {text!r}")
+    return v
+
+
+# The failed fraction of an ensemble's launches above which the job failed
+# (exit 1): any failure by default, since the statistics are over the
+# launches that reached the muzzle and a failure may be anything but random
+DEFAULT_MAX_FAILED = 0.0
+
+
+def add_max_failed(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--max-failed",
+        type=fraction,
+        default=DEFAULT_MAX_FAILED,
+        metavar="FRACTION",
+        help="exit 1 when more than this fraction of the launches did not reach the muzzle, or none did "
+        "(default 0: any; the file and the statistics over those that did are still written)",
+    )
+
+
+def check_failed(command: str, counts: dict, max_failed: float, where: str = "") -> bool:
+    """Whether the launches whose `counts` ({result label: count}) are given
+    failed the job: none reached the muzzle, or more than `max_failed` of
+    them did not. If so, one line on stderr says how many and why."""
+    import sys
+
+    n = sum(counts.values())
+    completed = counts.get("muzzle", 0)
+    failed = n - completed
+    if n and completed and failed <= max_failed * n:
+        return False
+    how = ", ".join(f"{label} {k}" for label, k in counts.items() if label != "muzzle" and k)
+    if not completed:
+        tail = "no statistics"
+    else:
+        tail = f"more than --max-failed {max_failed:g} allows; the statistics are over the {completed} that did"
+    print(
+        f"jaxrail {command}: failed: {failed} of {n} launches{where} did not reach the muzzle ({how}); {tail}",
+        file=sys.stderr,
+    )
+    return True
+
+
 def add_scenario_args(p: argparse.ArgumentParser, tolerances: bool = True) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument(
@@ -89,6 +139,27 @@ def enable_compilation_cache() -> None:
     if cache:
         jax.config.update("jax_compilation_cache_dir", cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def table_value(value) -> str:
+    """A value in the command line's tables: "-" for what was not reached
+    (None or a non-finite number), floats to 6 digits."""
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(map(table_value, value)) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k}: {table_value(v)}" for k, v in value.items()) + "}"
+    return str(value)
+
+
+def print_table(d: dict) -> None:
+    """`key  value` lines, the keys aligned (`table_value` for the values)."""
+    width = max(map(len, d), default=0)
+    for key, value in d.items():
+        print(f"{key:<{width}}  {table_value(value)}")
 
 
 def print_json(obj) -> None:

@@ -6,7 +6,7 @@ import argparse
 import sys
 import time
 
-from jaxrail.cli._common import add_scenario_args, scenario_from_args
+from jaxrail.cli._common import add_max_failed, add_scenario_args, scenario_from_args
 
 HELP = """Run a grid of starts (x0, theta0) to the muzzle and map the leaning side
 (docs/model.md M11) of each: the picture of the launch's sensitivity to its start.
@@ -15,8 +15,13 @@ Grids are LO,HI,N with '=' when LO is negative: --x0-mm=-0.2,0.2,21
 --theta0-deg=-0.2,0.2,21 (the defaults). --out writes netCDF (dimensions theta0, x0: lean_side, lean_mean [m],
 wear_difference [m], muzzle_velocity [m/s], result, gouge_onset, gouge_side);
 --plot a PNG. --json prints one object: n, shape [n_theta0, n_x0], completed,
-failed, lean_right_fraction, lean_left_fraction, lean_none_fraction,
-wall_time [s], out, plot."""
+failed, result_counts, lean_right_fraction, lean_left_fraction,
+lean_none_fraction (of the completed starts), wall_time [s], out, plot.
+
+A start whose launch did not reach the muzzle has its result code, NaN
+lean_mean, wear_difference and muzzle_velocity and a missing lean_side
+(left blank in the figure). The command exits 1, saying so on stderr,
+when none reached it or more than --max-failed of them did not (default 0)."""
 
 
 def grid_spec(text: str) -> tuple[float, float, int]:
@@ -50,6 +55,7 @@ def register(sub) -> None:
     p.add_argument("--plot", metavar="BASIN.png", help="draw the map")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--json", action="store_true", help="print a summary as one JSON object on stdout")
+    add_max_failed(p)
     p.set_defaults(run=run, many_launches=True)
 
 
@@ -57,7 +63,7 @@ def run(args) -> int:
     import numpy as np
 
     scenario = scenario_from_args(args)
-    from jaxrail.cli._common import print_json
+    from jaxrail.cli._common import EXIT_FAILED, check_failed, print_json, print_table
     from jaxrail.errors import ConfigError, InputError
     from jaxrail.studies.basin import basin_map, plot_basin
 
@@ -81,18 +87,23 @@ def run(args) -> int:
         write_netcdf_atomic(ds, args.out)
     if args.plot:
         plot_basin(ds, args.plot, title=f"leaning side, {scenario.name}")
-    ok = ds["result"].values == 0
+    from jaxrail.solve.results import ResultCode
+
+    result = ds["result"].values
+    ok = result == ResultCode.MUZZLE
     side = ds["lean_side"].values[ok]
     n_ok = int(ok.sum())
 
     def frac(mask):
         return float(mask.sum()) / n_ok if n_ok else None
 
+    counts = {code.label: int((result == code).sum()) for code in ResultCode}
     summary = {
-        "n": int(ds["result"].size),
-        "shape": [int(s) for s in ds["result"].shape],
+        "n": int(result.size),
+        "shape": [int(s) for s in result.shape],
         "completed": n_ok,
-        "failed": int(ds["result"].size) - n_ok,
+        "failed": int(result.size) - n_ok,
+        "result_counts": counts,
         "lean_right_fraction": frac(side == 1),
         "lean_left_fraction": frac(side == -1),
         "lean_none_fraction": frac(side == 0),
@@ -103,9 +114,8 @@ def run(args) -> int:
     if args.json:
         print_json(summary)
     else:
-        for key, value in summary.items():
-            print(f"{key:<20}  {value}")
+        print_table(summary)
         for label, path in (("map", args.out), ("figure", args.plot)):
             if path:
                 print(f"{label} written to {path}", file=sys.stderr)
-    return 0
+    return EXIT_FAILED if check_failed("basin", counts, args.max_failed) else 0

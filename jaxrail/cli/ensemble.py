@@ -6,7 +6,7 @@ import argparse
 import sys
 import time
 
-from jaxrail.cli._common import add_scenario_args, positive_int, scenario_from_args
+from jaxrail.cli._common import add_max_failed, add_scenario_args, positive_int, scenario_from_args
 
 HELP = """Run N launches with random inputs and report gouging statistics (docs/model.md M11).
 
@@ -29,7 +29,16 @@ gouging_side_fractions, onset_position_quantiles [m], onset_time_quantiles [s],
 lean_right_fraction, lean_left_fraction, lean_none_fraction, mean_steps, rtol,
 atol, seed, computed (launches run by this call), wall_time [s],
 trajectories_per_second (computed / wall_time), devices, out. With --sweep the
-statistics are lists over the points, beside sweep_key and sweep_values."""
+statistics are lists over the points, beside sweep_key and sweep_values.
+
+A launch that did not reach the muzzle keeps its result code (no_exit,
+max_steps, failed) and NaN for what it did not reach; the statistics are over
+the launches that did. The command exits 1, saying so on stderr, when none
+did or more than --max-failed of them did not (default 0: any failure).
+
+Exit codes: 0 done, 1 launches failed (above), 2 bad input (nothing run), 3
+the results file could not be written (the checkpoint is kept), 130
+interrupted (the checkpoint is kept: rerun with --resume)."""
 
 
 def seed_int(text: str) -> int:
@@ -91,6 +100,7 @@ def register(sub) -> None:
     p.add_argument("--out", metavar="FILE.nc", help="results file (netCDF); checkpoints in FILE.nc.partial/")
     p.add_argument("--resume", action="store_true", help="continue a killed run of the same configuration")
     p.add_argument("--json", action="store_true", help="print the statistics as one JSON object on stdout")
+    add_max_failed(p)
     p.set_defaults(run=run, many_launches=True)
 
 
@@ -144,7 +154,7 @@ def connect(address):
 
 def run(args) -> int:
     scenario = scenario_from_args(args)
-    from jaxrail.cli._common import print_json
+    from jaxrail.cli._common import EXIT_FAILED, check_failed, print_json, print_table
     from jaxrail.errors import ConfigError, InputError
     from jaxrail.studies.ensemble import run_ensemble
     from jaxrail.studies.parameter_sweep import parse_sweep, sweep
@@ -187,15 +197,13 @@ def run(args) -> int:
     if args.json:
         print_json(stats)
     else:
-        _print_human(stats)
+        print_table(stats)
         if args.out:
             print(f"results written to {args.out}", file=sys.stderr)
-    return 0
-
-
-def _print_human(stats: dict) -> None:
-    width = max(map(len, stats))
-    for key, value in stats.items():
-        if isinstance(value, float):
-            value = f"{value:.6g}"
-        print(f"{key:<{width}}  {value}")
+    if args.sweep:
+        failed = [
+            check_failed("ensemble", counts, args.max_failed, f" at {stats['sweep_key']}={value}")
+            for counts, value in zip(stats["result_counts"], stats["sweep_values"], strict=True)
+        ]
+        return EXIT_FAILED if any(failed) else 0
+    return EXIT_FAILED if check_failed("ensemble", stats["result_counts"], args.max_failed) else 0

@@ -51,17 +51,35 @@ def run(args) -> int:
         for path in paths.values():
             print(f"written {path}", file=sys.stderr)
     summaries = paper.summaries(runs)
+    failed = [k for k, s in summaries.items() if s["result"] != "muzzle"]
     if args.json:
         print_json(summaries)
-        return 0
-    print(
-        f"{'No.':<4} {'muzzle [m/s]':>12} {'exit [ms]':>9} {'max|x| [mm]':>11} {'max|θ| [deg]':>12} "
-        f"{'lean [mm]':>9} {'side':>5} {'W_1 [mm]':>8} {'W_2 [mm]':>8}  result"
-    )
-    for k, s in summaries.items():
+    else:
         print(
-            f"{k:<4} {s['muzzle_velocity']:>12.2f} {s['exit_time'] * 1e3:>9.4f} {s['max_abs_x'] * 1e3:>11.4f} "
-            f"{math.degrees(s['max_abs_theta']):>12.3f} {s['lean_mean'] * 1e3:>+9.4f} {s['lean_side']:>5} "
-            f"{s['wear_right'] * 1e3:>8.4f} {s['wear_left'] * 1e3:>8.4f}  {s['result']}"
+            f"{'No.':<4} {'muzzle [m/s]':>12} {'exit [ms]':>9} {'max|x| [mm]':>11} {'max|θ| [deg]':>12} "
+            f"{'lean [mm]':>9} {'side':>5} {'W_1 [mm]':>8} {'W_2 [mm]':>8}  result"
         )
+        for k, s in summaries.items():
+            print(
+                f"{k:<4} {_cell(s['muzzle_velocity'], 1, '12.2f')} {_cell(s['exit_time'], 1e3, '9.4f')} "
+                f"{_cell(s['max_abs_x'], 1e3, '11.4f')} {_cell(s['max_abs_theta'], math.degrees(1), '12.3f')} "
+                f"{_cell(s['lean_mean'], 1e3, '+9.4f')} {s['lean_side'] or '-':>5} "
+                f"{_cell(s['wear_right'], 1e3, '8.4f')} {_cell(s['wear_left'], 1e3, '8.4f')}  {s['result']}"
+            )
+    if failed:
+        from jaxrail.cli._common import EXIT_FAILED
+
+        print(
+            f"jaxrail examples: failed: No.{', No.'.join(failed)} did not reach the muzzle "
+            f"({', '.join(summaries[k]['result'] for k in failed)}); their values at the muzzle are not reported",
+            file=sys.stderr,
+        )
+        return EXIT_FAILED
     return 0
+
+
+def _cell(value, scale: float, spec: str) -> str:
+    """A table cell: value x scale in `spec`, or "-" right-aligned where the
+    launch did not reach it (None)."""
+    width = int(spec.lstrip("+").split(".")[0])
+    return f"{'-':>{width}}" if value is None else f"{value * scale:>{spec}}"

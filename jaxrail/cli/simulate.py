@@ -11,7 +11,18 @@ HELP = """Run one launch from the breech to the muzzle and print its summary.
 --json prints one JSON object (SI units): muzzle_velocity [m/s], exit_time [s],
 peak_current [A], x_exit [m], theta_exit [rad], wear_right [m], wear_left [m],
 max_abs_x [m], max_abs_theta [rad], lean_mean [m], lean_side ("right", "left",
-"none"), num_steps, result ("muzzle", "no_exit", "max_steps", "failed")."""
+"none"), num_steps, result ("muzzle", "no_exit", "max_steps", "failed").
+
+A launch that does not reach the muzzle (result other than "muzzle") prints
+null (JSON) or "-" (table) for what it did not reach: muzzle_velocity,
+exit_time, x_exit, theta_exit, wear_right, wear_left, lean_mean, lean_side;
+peak_current, max_abs_x, max_abs_theta and num_steps are over the part it
+ran. It says so on stderr and exits 1; --out and --plot still record the
+trajectory it ran (NaN and the result code in the file's summary attributes,
+the result in the figure's title).
+
+Exit codes: 0 the launch reached the muzzle, 1 it did not, 2 bad input
+(nothing run), 3 a result could not be written, 130 interrupted."""
 
 
 def register(sub) -> None:
@@ -31,8 +42,9 @@ def _raw():
 
 def run(args) -> int:
     scenario = scenario_from_args(args)
-    from jaxrail.cli._common import print_json
+    from jaxrail.cli._common import EXIT_FAILED, print_json, print_table
     from jaxrail.solve.launch import simulate
+    from jaxrail.solve.results import ResultCode
 
     solution = simulate(scenario.params, scenario.start, **scenario.solver_options)
     summary = solution.summary.to_dict()
@@ -47,10 +59,19 @@ def run(args) -> int:
     if args.json:
         print_json(summary)
     else:
-        width = max(map(len, summary))
-        for key, value in summary.items():
-            print(f"{key:<{width}}  {value:.6g}" if isinstance(value, float) else f"{key:<{width}}  {value}")
-        for label, path in (("trajectory", args.out), ("figure", args.plot)):
-            if path:
-                print(f"{label} written to {path}", file=sys.stderr)
-    return 0
+        print_table(summary)
+    of_failed = "" if solution.summary.reached else " (of the launch that failed)"
+    for label, path in (("trajectory", args.out), ("figure", args.plot)):
+        if path and not args.json:
+            print(f"{label}{of_failed} written to {path}", file=sys.stderr)
+    if solution.summary.reached:
+        return 0
+    code = ResultCode(int(solution.summary.result))
+    t_end, y_end = float(solution.ts[-1]), float(solution.states.y[-1])
+    print(
+        f"jaxrail simulate: failed: the launch {code.meaning} ({code.label}: at t = {t_end:.6g} s the armature "
+        f"was at y = {y_end:.6g} m of L_b = {float(scenario.params.launcher.L_b):.6g} m); the values at the "
+        "muzzle are not reported",
+        file=sys.stderr,
+    )
+    return EXIT_FAILED

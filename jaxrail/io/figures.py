@@ -61,9 +61,12 @@ def plot_launch(solution: Solution, path: str | Path, title: str = "") -> Path:
     for ax in axes.flat:
         ax.grid(alpha=0.3)
     summ = solution.summary
-    fig.suptitle(
-        f"{title}  muzzle {float(summ.muzzle_velocity):.0f} m/s at {float(summ.exit_time) * 1e3:.3f} ms, "
-        f"peak {float(summ.peak_current) / 1e3:.0f} kA".strip()
-    )
+    if summ.reached:
+        outcome = f"muzzle {float(summ.muzzle_velocity):.0f} m/s at {float(summ.exit_time) * 1e3:.3f} ms"
+    else:
+        from jaxrail.solve.results import ResultCode
+
+        outcome = f"did NOT reach the muzzle ({ResultCode(int(summ.result)).label})"
+    fig.suptitle(f"{title}  {outcome}, peak {float(summ.peak_current) / 1e3:.0f} kA".strip())
     fig.tight_layout()
     return save_figure(fig, path)

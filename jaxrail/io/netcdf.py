@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -39,13 +40,13 @@ def trajectory_dataset(solution: Solution, config: dict, name: str = "") -> xr.D
         data[var] = (dims, values, {"units": unit, "long_name": long_name})
     data["current"] = ("time", np.asarray(states.current), {"units": "A", "long_name": "launcher current"})
     ds = xr.Dataset(data, coords={"time": ("time", np.asarray(solution.ts), {"units": "s"})})
-    summary = solution.summary.to_dict()
+    summary = solution.summary.to_dict()  # None for what the launch did not reach
     ds.attrs.update(
         title=f"jaxrail launch {name}".strip(),
         jaxrail_version=__version__,
         config_json=json.dumps(config),
         summary_json=json.dumps(summary),
-        **{f"summary_{k}": v for k, v in summary.items()},
+        **{f"summary_{k}": math.nan if v is None else v for k, v in summary.items()},
     )
     return ds
 

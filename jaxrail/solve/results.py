@@ -8,6 +8,7 @@ with `summarise` from the final state and the running maxima.
 from __future__ import annotations
 
 import enum
+import math
 
 import diffrax
 import equinox as eqx
@@ -19,6 +20,25 @@ from jaxrail.physics.params import Params
 from jaxrail.physics.state import State, index
 
 LEAN_THRESHOLD = 1e-6  # |mean front position| below this is "none" [m] (M11)
+
+# What only a launch that reached the muzzle has: its state at the exit and
+# the mean over the last 20% of the barrel (M11). A launch that did not reach
+# it (any result but MUZZLE) has NaN there (`lean_side`: LEAN_NOT_REACHED),
+# None in `Summary.to_dict` (JSON null, "-" in the command line's tables).
+# What stays meaningful is what it did over the part it ran: peak_current,
+# max_abs_x, max_abs_theta, num_steps (and in the ensemble engine the M11
+# gouging monitor: an onset before the failure did happen).
+AT_MUZZLE = (
+    "muzzle_velocity",
+    "exit_time",
+    "x_exit",
+    "theta_exit",
+    "wear_right",
+    "wear_left",
+    "lean_mean",
+    "lean_side",
+)
+LEAN_NOT_REACHED = -128  # lean_side of a launch that did not reach the muzzle (the int8 fill value in files)
 
 
 class ResultCode(enum.IntEnum):
@@ -34,6 +54,16 @@ class ResultCode(enum.IntEnum):
         """The code's name in files and JSON: "muzzle", "no_exit", ..."""
         return self.name.lower()
 
+    @property
+    def meaning(self) -> str:
+        """What the code says happened, for messages."""
+        return {
+            ResultCode.MUZZLE: "reached the muzzle",
+            ResultCode.NO_EXIT: "did not reach the muzzle by solver.t_max",
+            ResultCode.MAX_STEPS: "ran out of solver steps (solver.max_steps) before the muzzle",
+            ResultCode.FAILED: "failed (a non-finite state or rate) before the muzzle",
+        }[self]
+
 
 LEAN_NAMES = {1: "right", -1: "left", 0: "none"}
 
@@ -46,6 +76,9 @@ class Summary(eqx.Module):
     max_abs_x [m], max_abs_theta [rad], lean_mean: mean front position over the
     last 20% of the barrel [m], lean_side: +1 right, -1 left, 0 none,
     num_steps: solver steps (accepted and rejected), result: a ResultCode.
+    A launch whose result is not MUZZLE has NaN in the fields of
+    `AT_MUZZLE` (lean_side: `LEAN_NOT_REACHED`); its peak_current and maxima
+    are over the part it ran.
     """
 
     muzzle_velocity: Float[Array, "*batch"]
@@ -68,31 +101,43 @@ class Summary(eqx.Module):
         state z1 (M1), with the running maxima and counts its solver kept:
         the one place `simulate` and the ensemble engine build it."""
         k = params.circuit.n_modules
+        reached = jnp.asarray(result) == ResultCode.MUZZLE
         at = lambda name: z1[index(k, name)]  # noqa: E731
+        if_reached = lambda v: jnp.where(reached, v, jnp.nan)  # noqa: E731
         lean_mean = at("lean") / ((1.0 - LEAN_START_FRACTION) * params.launcher.L_b)
         return cls(
-            muzzle_velocity=at("v_y"),
-            exit_time=t1,
+            muzzle_velocity=if_reached(at("v_y")),
+            exit_time=if_reached(t1),
             peak_current=peak_current,
-            x_exit=at("x"),
-            theta_exit=at("theta"),
-            wear_right=at("W_1"),
-            wear_left=at("W_2"),
+            x_exit=if_reached(at("x")),
+            theta_exit=if_reached(at("theta")),
+            wear_right=if_reached(at("W_1")),
+            wear_left=if_reached(at("W_2")),
             max_abs_x=max_abs_x,
             max_abs_theta=max_abs_theta,
-            lean_mean=lean_mean,
-            lean_side=lean_side(lean_mean),
+            lean_mean=if_reached(lean_mean),
+            lean_side=jnp.where(reached, lean_side(lean_mean), LEAN_NOT_REACHED).astype(jnp.int32),
             num_steps=num_steps,
             result=result,
         )
 
     def to_dict(self) -> dict:
-        """A JSON-ready dict of one launch's summary (the `--json` keys)."""
+        """A JSON-ready dict of one launch's summary (the `--json` keys):
+        None for what the launch did not reach (`AT_MUZZLE`) and for any
+        non-finite number, never NaN."""
         d = {name: getattr(self, name).item() for name in self.__dataclass_fields__}
-        d["lean_side"] = LEAN_NAMES[int(d["lean_side"])]
+        for name, value in d.items():
+            if isinstance(value, float) and not math.isfinite(value):
+                d[name] = None
+        d["lean_side"] = LEAN_NAMES.get(int(d["lean_side"]))
         d["result"] = ResultCode(int(d["result"])).label
         d["num_steps"] = int(d["num_steps"])
         return d
+
+    @property
+    def reached(self) -> bool:
+        """Whether this (unbatched) launch reached the muzzle."""
+        return int(self.result) == ResultCode.MUZZLE
 
 
 class Solution(eqx.Module):

@@ -54,8 +54,10 @@ def basin_map(
     def grid_of(name):
         return out[name].reshape(shape)
 
+    from jaxrail.studies.dataset import LEAN_SIDE_ENCODING, lean_side_values
+
     data = {
-        "lean_side": (("theta0", "x0"), grid_of("lean_side").astype(np.int8), {"flag_meanings": "left none right"}),
+        "lean_side": (("theta0", "x0"), lean_side_values(grid_of("lean_side")), {"flag_meanings": "left none right"}),
         "lean_mean": (("theta0", "x0"), grid_of("lean_mean"), {"units": "m"}),
         "wear_difference": (("theta0", "x0"), grid_of("wear_right") - grid_of("wear_left"), {"units": "m"}),
         "muzzle_velocity": (("theta0", "x0"), grid_of("muzzle_velocity"), {"units": "m/s"}),
@@ -68,7 +70,7 @@ def basin_map(
 
     from jaxrail._version import __version__
 
-    return xr.Dataset(
+    ds = xr.Dataset(
         data,
         coords={
             "x0": ("x0", x0_values, {"units": "m"}),
@@ -82,6 +84,8 @@ def basin_map(
             "jaxrail_version": __version__,
         },
     )
+    ds["lean_side"].encoding.update(LEAN_SIDE_ENCODING)
+    return ds
 
 
 def plot_basin(ds: xr.Dataset, path: str | Path, title: str | None = None) -> Path:
@@ -107,7 +111,8 @@ def plot_basin(ds: xr.Dataset, path: str | Path, title: str | None = None) -> Pa
     ax.set_title("leaning side: red right, blue left, grey none")
     ax = axes[1]
     lean = ds["lean_mean"].values * 1e6
-    lim = np.nanmax(np.abs(lean)) or 1.0
+    finite = np.abs(lean[np.isfinite(lean)])
+    lim = float(finite.max()) if finite.size and finite.max() > 0 else 1.0
     m = ax.pcolormesh(x, t, lean, cmap="RdBu_r", vmin=-lim, vmax=lim, shading="nearest")
     fig.colorbar(m, ax=ax, label="mean front position, last 20% of the barrel [um]")
     ax.set_xlabel("x0 [mm]")

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-from jaxrail.solve.results import LEAN_NAMES, ResultCode
+from jaxrail.solve.results import LEAN_NAMES, LEAN_NOT_REACHED, ResultCode
 from jaxrail.studies.spec import FORMAT_VERSION, EnsembleSpec
 
 # Known per-launch outputs: name -> (unit, long name). Outputs the engine adds
@@ -30,6 +30,19 @@ OUTPUT_ATTRS = {
     "num_steps": ("1", "solver steps, accepted and rejected"),
     "result": ("1", "result code of the launch"),
 }
+
+
+# lean_side in files: int8 flags -1 left, 0 none, +1 right, and the fill value
+# -128 (missing: the launch did not reach the muzzle); in memory, as xarray
+# reads it back, float32 with NaN there
+LEAN_SIDE_ENCODING = {"dtype": "int8", "_FillValue": np.int8(LEAN_NOT_REACHED)}
+
+
+def lean_side_values(codes) -> np.ndarray:
+    """The engine's lean_side codes as the dataset holds them: float32, NaN
+    where the launch did not reach the muzzle (`LEAN_NOT_REACHED`)."""
+    codes = np.asarray(codes)
+    return np.where(codes == LEAN_NOT_REACHED, np.nan, codes).astype(np.float32)
 
 
 def load_ensemble(path: str | Path) -> xr.Dataset:
@@ -69,13 +82,17 @@ def ensemble_dataset(spec: EnsembleSpec, n: int, inputs: dict, outputs: dict, sp
             values = values.astype(np.int8)
             attrs.update(flag_values=np.array([c.value for c in ResultCode], dtype=np.int8))
             attrs.update(flag_meanings=" ".join(c.label for c in ResultCode))
-        elif name == "lean_side" or name.endswith("_side"):
+        elif name == "lean_side":
+            values = lean_side_values(values)
+            attrs.update(flag_values=np.array([-1, 0, 1], dtype=np.int8), flag_meanings="left none right")
+        elif name.endswith("_side"):
             values = values.astype(np.int8)
             attrs.update(flag_values=np.array([-1, 0, 1], dtype=np.int8), flag_meanings="left none right")
         elif values.dtype == np.bool_:
             values = values.astype(np.int8)
         data[name] = (dims, values, attrs)
     ds = xr.Dataset(data, coords={"launch": ("launch", np.arange(n, dtype=np.int64))})
+    ds["lean_side"].encoding.update(LEAN_SIDE_ENCODING)
     s = spec.solver
     ds.attrs.update(
         title=f"jaxrail Monte Carlo ensemble {spec.scenario.name}",

@@ -1,6 +1,7 @@
 """The command line: --json contract, files written, one-line errors with exit 2."""
 
 import json
+import math
 import subprocess
 import sys
 
@@ -8,6 +9,7 @@ import pytest
 import xarray as xr
 
 from jaxrail.cli import main
+from jaxrail.solve.results import AT_MUZZLE
 
 SIMULATE_KEYS = {
     "muzzle_velocity",
@@ -78,3 +80,65 @@ def test_console_script_reports_bad_config_without_traceback(tmp_path):
     assert r.returncode == 2
     assert r.stdout == ""
     assert r.stderr.strip().count("\n") == 0 and "armature.m must be > 0" in r.stderr
+
+
+def test_launch_short_of_the_muzzle_prints_null_and_exits_1(tmp_path, capsys):
+    """Issue 14, item 1: t_max passes before the muzzle. Nothing it did not
+    reach is printed or stored as a number; stderr says so; exit 1. The
+    trajectory it ran is still written, marked with its result."""
+    out, png = tmp_path / "short.nc", tmp_path / "short.png"
+    args = ["simulate", "--example", "4", "--set", "solver.t_max=1e-4", "--out", str(out), "--plot", str(png)]
+    assert main([*args, "--json"]) == 1
+    cap = capsys.readouterr()
+    summary = json.loads(cap.out)
+    assert summary["result"] == "no_exit"
+    assert all(summary[k] is None for k in AT_MUZZLE)
+    assert summary["peak_current"] > 0 and summary["max_abs_x"] > 0 and summary["num_steps"] > 0
+    err = cap.err.strip()
+    assert "\n" not in err and "did not reach the muzzle" in err and "no_exit" in err
+    with xr.open_dataset(out) as ds:
+        assert ds.attrs["summary_result"] == "no_exit"
+        assert math.isnan(ds.attrs["summary_muzzle_velocity"]) and math.isnan(ds.attrs["summary_exit_time"])
+        assert json.loads(ds.attrs["summary_json"])["muzzle_velocity"] is None
+    assert png.stat().st_size > 10_000
+
+
+def test_table_shows_a_dash_for_what_was_not_reached(capsys):
+    assert main(["simulate", "--example", "4", "--set", "solver.max_steps=10"]) == 1
+    cap = capsys.readouterr()
+    rows = dict(line.split(None, 1) for line in cap.out.splitlines())
+    assert rows["result"] == "max_steps" and rows["num_steps"] == "10"
+    assert all(rows[k] == "-" for k in AT_MUZZLE)
+    assert "solver steps" in cap.err and cap.err.count("\n") == 1
+
+
+def test_basin_counts_failed_starts_and_exits_1(tmp_path, monkeypatch, capsys):
+    """A basin map whose starts partly failed: the fractions are over the
+    completed starts, the failed ones are counted and blank in the figure,
+    and the command exits 1 unless --max-failed allows them."""
+    import numpy as np
+
+    from jaxrail.studies import basin
+
+    def fake_basin_map(scenario, x0, theta0, **kw):
+        shape = (len(theta0), len(x0))
+        result = np.array([[0, 0], [0, 1]], dtype=np.int8)
+        side = np.where(result == 0, np.array([[1.0, -1.0], [1.0, 0.0]]), np.nan).astype(np.float32)
+        lean = np.where(result == 0, 1e-5 * side, np.nan)
+        dims = ("theta0", "x0")
+        data = {"lean_side": (dims, side), "lean_mean": (dims, lean), "result": (dims, result)}
+        data.update(wear_difference=(dims, lean), muzzle_velocity=(dims, np.where(result == 0, 800.0, np.nan)))
+        assert shape == result.shape
+        return xr.Dataset(data, coords={"x0": ("x0", x0), "theta0": ("theta0", theta0)})
+
+    monkeypatch.setattr(basin, "basin_map", fake_basin_map)
+    png = tmp_path / "b.png"
+    args = ["basin", "--example", "4", "--x0-mm=-0.1,0.1,2", "--theta0-deg=-0.1,0.1,2", "--json"]
+    assert main([*args, "--plot", str(png)]) == 1
+    cap = capsys.readouterr()
+    report = json.loads(cap.out)
+    assert (report["completed"], report["failed"], report["result_counts"]["no_exit"]) == (3, 1, 1)
+    assert report["lean_right_fraction"] == pytest.approx(2 / 3)
+    assert "1 of 4 launches did not reach the muzzle" in cap.err
+    assert png.stat().st_size > 1000
+    assert main([*args, "--max-failed", "0.25"]) == 0

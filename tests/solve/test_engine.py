@@ -38,7 +38,7 @@ from jaxrail.physics.params import Start
 from jaxrail.physics.state import index
 from jaxrail.solve import engine
 from jaxrail.solve.launch import simulate, solve_launch
-from jaxrail.solve.results import ResultCode
+from jaxrail.solve.results import AT_MUZZLE, LEAN_NOT_REACHED, ResultCode
 
 N = 20
 NAN_LAUNCH, UNCHARGED_LAUNCH = 4, 5
@@ -234,7 +234,12 @@ def test_failing_launches_flagged_others_complete(runs, references):
     assert codes[NAN_LAUNCH] == ResultCode.FAILED
     assert int(references["sim"][NAN_LAUNCH].result) == ResultCode.FAILED
     assert codes[UNCHARGED_LAUNCH] == ResultCode.NO_EXIT
-    assert float(res.exit_time[UNCHARGED_LAUNCH]) == pytest.approx(10e-3, rel=1e-12)
+    # what a launch short of the muzzle did not reach is NaN, never t_max or 0
+    for i in (NAN_LAUNCH, UNCHARGED_LAUNCH):
+        for name in AT_MUZZLE[:-1]:
+            assert np.isnan(float(getattr(res, name)[i])), (i, name)
+        assert int(res.lean_side[i]) == LEAN_NOT_REACHED
+    assert float(res.peak_current[UNCHARGED_LAUNCH]) == 0.0 and int(res.num_steps[UNCHARGED_LAUNCH]) > 0
     others = np.delete(codes, [NAN_LAUNCH, UNCHARGED_LAUNCH])
     assert np.all(others == ResultCode.MUZZLE)
     # the NaN launch fails at once: its lane goes on to the next launch

@@ -20,7 +20,7 @@ import xarray as xr
 
 from jaxrail.errors import ConfigError, ResumeError
 from jaxrail.scenario.config import load_scenario
-from jaxrail.solve.results import ResultCode
+from jaxrail.solve.results import AT_MUZZLE, ResultCode
 from jaxrail.studies.checkpoint import checkpoint_dir
 from jaxrail.studies.dataset import load_ensemble
 from jaxrail.studies.ensemble import run_ensemble
@@ -101,6 +101,40 @@ def test_failed_launches_are_flagged_and_the_rest_goes_on(reference):
     np.testing.assert_array_equal(ds["result"].values[~over], ResultCode.MUZZLE)
     for k in ("muzzle_velocity", "lean_mean", "num_steps", "x_exit"):
         np.testing.assert_array_equal(ds[k].values[~over], ref[k].values[~over], err_msg=k)
+    # what the failed launches did not reach is NaN (lean_side missing), never a number
+    for k in AT_MUZZLE:
+        assert np.all(np.isnan(ds[k].values[over])), k
+    assert np.all(ds["num_steps"].values[over] == budget) and np.all(ds["peak_current"].values[over] > 0)
+
+
+def test_cli_exits_1_when_launches_fail(reference, capsys):
+    """Issue 14, item 1: an ensemble with failed launches exits 1 and says
+    so, unless --max-failed allows their fraction."""
+    from jaxrail.cli import main
+
+    ens, _ = reference
+    budget = int(np.median(ens.dataset["num_steps"].values))
+    args = ["ensemble", "--example", "4", "--set", SHORT[0], "--set", f"solver.max_steps={budget}", "--n", str(N)]
+    args += ["--seed", "5", "--lanes", str(LANES), "--chunk", "8", "--devices", "1", "--no-progress", "--json"]
+    assert main(args) == 1
+    cap = capsys.readouterr()
+    report = json.loads(cap.out)
+    failed = report["failed"]
+    assert 0 < failed < N and report["result_counts"]["max_steps"] == failed
+    assert f"{failed} of {N} launches did not reach the muzzle" in cap.err and cap.err.count("\n") == 1
+    assert main([*args, "--max-failed", str(failed / N)]) == 0
+    assert capsys.readouterr().err == ""
+    assert main([*args, "--max-failed", str((failed - 1) / N)]) == 1
+
+
+def test_no_completed_launch_fails_whatever_max_failed(capsys):
+    from jaxrail.cli._common import check_failed
+
+    assert check_failed("ensemble", {"muzzle": 0, "no_exit": 8}, 1.0)
+    err = capsys.readouterr().err
+    assert "8 of 8 launches did not reach the muzzle (no_exit 8); no statistics" in err
+    assert not check_failed("ensemble", {"muzzle": 7, "no_exit": 1}, 0.125)
+    assert check_failed("ensemble", {"muzzle": 7, "failed": 1}, 0.1)
 
 
 def test_gouging_thresholds_reach_the_engine(reference, scenario):
