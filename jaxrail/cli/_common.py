@@ -8,6 +8,7 @@ import math
 import os
 from pathlib import Path
 
+from jaxrail.errors import excerpt
 from jaxrail.scenario.config import Scenario, load_scenario
 
 # Exit codes of every command (docs in README "What each command prints")
@@ -22,16 +23,16 @@ def example_number(text: str) -> int:
     try:
         return int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an example number 1..11, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected an example number 1..11, got {excerpt(text)}") from None
 
 
 def positive_float(text: str) -> float:
     try:
         v = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {excerpt(text)}") from None
     if not v > 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {excerpt(text)}")
     return v
 
 
@@ -39,9 +40,9 @@ def _int_at_least(text: str, low: int, what: str) -> int:
     try:
         v = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected {what}, got {excerpt(text)}") from None
     if v < low:
-        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected {what}, got {excerpt(text)}")
     return v
 
 
@@ -57,9 +58,9 @@ def fraction(text: str) -> float:
     try:
         v = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1], got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1], got {excerpt(text)}") from None
     if not 0 <= v <= 1:
-        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1], got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1], got {excerpt(text)}")
     return v
 
 

@@ -7,6 +7,7 @@ import sys
 import time
 
 from jaxrail.cli._common import add_max_failed, add_scenario_args, scenario_from_args
+from jaxrail.errors import excerpt
 
 HELP = """Run a grid of starts (x0, theta0) to the muzzle and map the leaning side
 (docs/model.md M11) of each: the picture of the launch's sensitivity to its start.
@@ -31,9 +32,9 @@ def grid_spec(text: str) -> tuple[float, float, int]:
         if len(parts) != 3:
             raise ValueError
     except (ValueError, IndexError):
-        raise argparse.ArgumentTypeError(f"expected LO,HI,N (e.g. -0.2,0.2,21), got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected LO,HI,N (e.g. -0.2,0.2,21), got {excerpt(text)}") from None
     if n < 1 or not hi >= lo:
-        raise argparse.ArgumentTypeError(f"expected LO <= HI and N >= 1, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected LO <= HI and N >= 1, got {excerpt(text)}")
     return lo, hi, n
 
 

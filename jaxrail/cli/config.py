@@ -15,17 +15,21 @@ def register(sub) -> None:
     csub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
     show = csub.add_parser("show", help="print every key with its value and unit")
     add_scenario_args(show, tolerances=False)
-    show.add_argument("--json", action="store_true", help='print {"config": {...}, "units": {...}} as one JSON object')
+    show.add_argument(
+        "--json",
+        action="store_true",
+        help='print {"name", "config", "units", "bounds" (each number\'s accepted [lo, hi], SI)} as one JSON object',
+    )
     show.set_defaults(run=run)
 
 
 def run(args) -> int:
     from jaxrail.cli._common import print_json
-    from jaxrail.scenario.config import to_toml, units
+    from jaxrail.scenario.config import bounds, to_toml, units
 
     scenario = scenario_from_args(args)
     if args.json:
-        print_json({"name": scenario.name, "config": scenario.config, "units": units()})
+        print_json({"name": scenario.name, "config": scenario.config, "units": units(), "bounds": bounds()})
     else:
         print(f"# jaxrail scenario: {scenario.name} (SI units unless a key says otherwise)\n")
         print(to_toml(scenario.config), end="")

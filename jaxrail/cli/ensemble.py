@@ -7,6 +7,7 @@ import sys
 import time
 
 from jaxrail.cli._common import add_max_failed, add_scenario_args, positive_int, scenario_from_args
+from jaxrail.errors import excerpt
 
 HELP = """Run N launches with random inputs and report gouging statistics (docs/model.md M11).
 
@@ -45,9 +46,9 @@ def seed_int(text: str) -> int:
     try:
         v = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer seed in [0, 2^32), got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected an integer seed in [0, 2^32), got {excerpt(text)}") from None
     if not 0 <= v < 2**32:
-        raise argparse.ArgumentTypeError(f"expected an integer seed in [0, 2^32), got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected an integer seed in [0, 2^32), got {excerpt(text)}")
     return v
 
 
@@ -113,13 +114,13 @@ def parse_thresholds(items) -> dict:
         name, _, value = item.partition("=")
         name = name.strip()
         if name not in known:
-            raise InputError(f"--threshold {item!r}: name must be one of {', '.join(known)}")
+            raise InputError(f"--threshold {excerpt(item)}: name must be one of {', '.join(known)}")
         try:
             v = float(value)
         except ValueError:
-            raise InputError(f"--threshold {name}: expected a number, got {value!r}") from None
+            raise InputError(f"--threshold {name}: expected a number, got {excerpt(value)}") from None
         if not v > 0 or v == float("inf"):
-            raise InputError(f"--threshold {name}: expected a positive number, got {value!r}")
+            raise InputError(f"--threshold {name}: expected a positive number, got {excerpt(value)}")
         out[name] = v
     return out
 

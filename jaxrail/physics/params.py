@@ -12,6 +12,13 @@ differs from the attribute, its TOML key (`Friction.lam` is `lambda`).
 writer from these declarations. Rules: "pos" (> 0), "nonneg" (>= 0), "real"
 (finite), "frac" (in [0, 1]), "times" (a non-decreasing list of times >= 0),
 "bool", or a tuple of allowed strings.
+
+`bounds` (lo, hi), SI and inclusive, is the range the model accepts for a
+key: wide (orders of magnitude around the M9 launcher), but finite, so that
+every product in the vector field stays far inside float64 and the step
+controller meets its tolerances (docs/model.md, "Accepted ranges"). The
+bounds that tie keys together (a start inside the bore, the stored energy's
+speed, ...) are `jaxrail.scenario.config.CROSS_CHECKS`.
 """
 
 from __future__ import annotations
@@ -27,16 +34,21 @@ def _f64(value) -> Array:
     return jnp.asarray(value, dtype=jnp.float64)
 
 
-def _leaf(default, unit: str, rule: str = "pos", key: str | None = None):
-    """A float64 leaf with its unit, validation rule and TOML key (the
-    attribute's name unless given)."""
-    return eqx.field(default=default, converter=_f64, metadata=dict(unit=unit, rule=rule, key=key))
+def _leaf(default, unit: str, rule: str = "pos", key: str | None = None, bounds: tuple[float, float] | None = None):
+    """A float64 leaf with its unit, validation rule, accepted range
+    `bounds` (lo, hi) [SI] and TOML key (the attribute's name unless given)."""
+    return eqx.field(default=default, converter=_f64, metadata=dict(unit=unit, rule=rule, key=key, bounds=bounds))
 
 
 def _switch(default, rule):
     """A static field: a switch that changes the traced program."""
     return eqx.field(default=default, static=True, metadata=dict(unit="-", rule=rule, key=None))
 
+
+# The largest start angle [rad]: the contact geometry of M4 is of small
+# angles (sin theta, the d0 (1 - cos theta) term dropped: 0.5% of d0 here)
+THETA_MAX = 0.1
+MAX_MODULES = 256  # capacitor modules K of a circuit (the state has 2K + 9 components)
 
 _M9_TRIGGERS = (0.0,) * 4 + (0.5e-3,) * 2 + (0.9e-3,) * 2 + (1.3e-3,) * 2 + (1.7e-3,) * 2  # [s]
 
@@ -49,11 +61,11 @@ class Circuit(eqx.Module):
     L_k: series inductance [H]; R_k: series resistance [Ohm]
     """
 
-    t_trigger: Float[Array, " K"] = _leaf(_M9_TRIGGERS, "s", "times")
-    C: Float[Array, " K"] = _leaf((1.0e-3,) * 12, "F")
-    U0: Float[Array, " K"] = _leaf((11.0e3,) * 12, "V", "nonneg")
-    L_k: Float[Array, " K"] = _leaf((25.0e-6,) * 12, "H")
-    R_k: Float[Array, " K"] = _leaf((4.0e-3,) * 12, "Ohm", "nonneg")
+    t_trigger: Float[Array, " K"] = _leaf(_M9_TRIGGERS, "s", "times", bounds=(0.0, 1.0))
+    C: Float[Array, " K"] = _leaf((1.0e-3,) * 12, "F", bounds=(1e-9, 10.0))
+    U0: Float[Array, " K"] = _leaf((11.0e3,) * 12, "V", "nonneg", bounds=(0.0, 1e6))
+    L_k: Float[Array, " K"] = _leaf((25.0e-6,) * 12, "H", bounds=(1e-12, 1.0))
+    R_k: Float[Array, " K"] = _leaf((4.0e-3,) * 12, "Ohm", "nonneg", bounds=(0.0, 1e3))
 
     @property
     def n_modules(self) -> int:
@@ -68,12 +80,12 @@ class Launcher(eqx.Module):
     L_b: barrel length, the muzzle is at y = L_b [m].
     """
 
-    L0: Scalar = _leaf(0.3e-6, "H", "nonneg")
-    L_prime: Scalar = _leaf(0.45e-6, "H/m")
-    R0: Scalar = _leaf(0.5e-3, "Ohm", "nonneg")
-    R_prime: Scalar = _leaf(0.1e-3, "Ohm/m", "nonneg")
-    d0: Scalar = _leaf(25e-3, "m")
-    L_b: Scalar = _leaf(3.0, "m")
+    L0: Scalar = _leaf(0.3e-6, "H", "nonneg", bounds=(0.0, 1e-3))
+    L_prime: Scalar = _leaf(0.45e-6, "H/m", bounds=(1e-9, 1e-4))
+    R0: Scalar = _leaf(0.5e-3, "Ohm", "nonneg", bounds=(0.0, 1e3))
+    R_prime: Scalar = _leaf(0.1e-3, "Ohm/m", "nonneg", bounds=(0.0, 1e3))
+    d0: Scalar = _leaf(25e-3, "m", bounds=(1e-3, 1.0))
+    L_b: Scalar = _leaf(3.0, "m", bounds=(1e-3, 1e3))
 
 
 class Armature(eqx.Module):
@@ -86,13 +98,13 @@ class Armature(eqx.Module):
     [N/A^2].
     """
 
-    m: Scalar = _leaf(0.060, "kg")
-    J: Scalar = _leaf(2.2e-5, "kg m^2")
-    a: Scalar = _leaf(10e-3, "m")
-    eps: Scalar = _leaf(3e-3, "m", "real")
-    rho: Scalar = _leaf(15e-3, "m", "real")
-    c: Scalar = _leaf(23e-3, "m")
-    kappa_P: Scalar = _leaf(1.0e-7, "N/A^2", "nonneg")
+    m: Scalar = _leaf(0.060, "kg", bounds=(1e-6, 1e3))
+    J: Scalar = _leaf(2.2e-5, "kg m^2", bounds=(1e-15, 1e3))
+    a: Scalar = _leaf(10e-3, "m", bounds=(1e-5, 1.0))
+    eps: Scalar = _leaf(3e-3, "m", "real", bounds=(-1.0, 1.0))
+    rho: Scalar = _leaf(15e-3, "m", "real", bounds=(-1.0, 1.0))
+    c: Scalar = _leaf(23e-3, "m", bounds=(1e-5, 1.0))
+    kappa_P: Scalar = _leaf(1.0e-7, "N/A^2", "nonneg", bounds=(0.0, 1e-3))
 
     @property
     def eta_f(self) -> Scalar:
@@ -112,14 +124,14 @@ class Contact(eqx.Module):
     at rest [m] (0 once the armature has moved).
     """
 
-    k_f: Scalar = _leaf(2e8, "N/m")
+    k_f: Scalar = _leaf(2e8, "N/m", bounds=(1.0, 1e12))
     # 2e6, the reference arm's tip stiffness (1.98e6, docs/geometry.md): with
     # 1e6 the worn armature pivots unstably about its loaded front contact to
     # ~6 deg (2.7% arm strain) and M10's behaviours 2 and 3 fail
     # (docs/model_notes.md, docs/paper_reproduction.md).
-    k_r: Scalar = _leaf(2e6, "N/m")
-    Delta_f: Scalar = _leaf(0.0, "m", "real")
-    Delta_r: Scalar = _leaf(0.5e-3, "m", "real")
+    k_r: Scalar = _leaf(2e6, "N/m", bounds=(1.0, 1e12))
+    Delta_f: Scalar = _leaf(0.0, "m", "real", bounds=(-1.0, 1.0))
+    Delta_r: Scalar = _leaf(0.5e-3, "m", "real", bounds=(-1.0, 1.0))
 
 
 class Friction(eqx.Module):
@@ -131,7 +143,7 @@ class Friction(eqx.Module):
 
     mu_s: Scalar = _leaf(0.25, "-", "frac")
     mu_d: Scalar = _leaf(0.05, "-", "frac")
-    lam: Scalar = _leaf(0.01, "s/m", "nonneg", key="lambda")
+    lam: Scalar = _leaf(0.01, "s/m", "nonneg", key="lambda", bounds=(0.0, 1e3))
 
 
 class Wear(eqx.Module):
@@ -141,8 +153,8 @@ class Wear(eqx.Module):
     [-]; H: armature hardness [Pa]. The front contact area is A_f = a c.
     """
 
-    K_w: Scalar = _leaf(5e-2, "-", "nonneg")
-    H: Scalar = _leaf(1.2e9, "Pa")
+    K_w: Scalar = _leaf(5e-2, "-", "nonneg", bounds=(0.0, 10.0))
+    H: Scalar = _leaf(1.2e9, "Pa", bounds=(1e6, 1e12))
     enabled: bool = _switch(False, "bool")
 
 
@@ -153,11 +165,11 @@ class Rail(eqx.Module):
     [N/m^2]; width: lateral thickness [m]; height [m].
     """
 
-    E: Scalar = _leaf(115e9, "Pa")
-    density: Scalar = _leaf(8900.0, "kg/m^3")
-    k_e: Scalar = _leaf(2.7e10, "N/m^2")
-    width: Scalar = _leaf(20e-3, "m")
-    height: Scalar = _leaf(56e-3, "m")
+    E: Scalar = _leaf(115e9, "Pa", bounds=(1e6, 1e13))
+    density: Scalar = _leaf(8900.0, "kg/m^3", bounds=(1.0, 1e5))
+    k_e: Scalar = _leaf(2.7e10, "N/m^2", bounds=(1e3, 1e15))
+    width: Scalar = _leaf(20e-3, "m", bounds=(1e-4, 1.0))
+    height: Scalar = _leaf(56e-3, "m", bounds=(1e-4, 1.0))
 
     @property
     def v_cr(self) -> Scalar:
@@ -170,7 +182,7 @@ class Rail(eqx.Module):
 class Taper(eqx.Module):
     """Tapered bore (M8). Delta_d: inward shift of each rail at the muzzle [m]."""
 
-    Delta_d: Scalar = _leaf(0.0, "m", "real")
+    Delta_d: Scalar = _leaf(0.0, "m", "real", bounds=(-1.0, 1.0))
 
 
 HUMP_RAILS = ("none", "right", "left", "both")
@@ -183,9 +195,9 @@ class Hump(eqx.Module):
     y_h: start [m]; tau: length [m]; A_h: height, inward [m].
     """
 
-    y_h: Scalar = _leaf(0.5, "m", "nonneg")
-    tau: Scalar = _leaf(0.3, "m")
-    A_h: Scalar = _leaf(0.0, "m", "real")
+    y_h: Scalar = _leaf(0.5, "m", "nonneg", bounds=(0.0, 1e3))
+    tau: Scalar = _leaf(0.3, "m", bounds=(1e-6, 1e3))
+    A_h: Scalar = _leaf(0.0, "m", "real", bounds=(-1.0, 1.0))
     rails: str = _switch("none", HUMP_RAILS)
 
     def __check_init__(self):
@@ -214,7 +226,7 @@ class Start(eqx.Module):
     theta0: rotation [rad]; v_x0 [m/s]; omega0 [rad/s].
     """
 
-    x0: Scalar = _leaf(0.0, "m", "real")
-    theta0: Scalar = _leaf(0.0, "rad", "real")
-    v_x0: Scalar = _leaf(0.0, "m/s", "real")
-    omega0: Scalar = _leaf(0.0, "rad/s", "real")
+    x0: Scalar = _leaf(0.0, "m", "real", bounds=(-1.0, 1.0))
+    theta0: Scalar = _leaf(0.0, "rad", "real", bounds=(-THETA_MAX, THETA_MAX))
+    v_x0: Scalar = _leaf(0.0, "m/s", "real", bounds=(-1e4, 1e4))
+    omega0: Scalar = _leaf(0.0, "rad/s", "real", bounds=(-1e6, 1e6))

@@ -19,15 +19,18 @@ from typing import Any
 import diffrax
 import numpy as np
 
-from jaxrail.errors import ConfigError
+from jaxrail.errors import ConfigError, excerpt
 from jaxrail.physics import params as P
 from jaxrail.scenario.examples import EXAMPLES
 
 SOLVERS = {"tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "dopri8": diffrax.Dopri8}
 
 
-def _option(default, unit: str, rule):
-    return dataclasses.field(default=default, metadata=dict(unit=unit, rule=rule, key=None))
+INT32_MAX = 2**31 - 1  # the engine's step counters are int32
+
+
+def _option(default, unit: str, rule, bounds=None):
+    return dataclasses.field(default=default, metadata=dict(unit=unit, rule=rule, key=None, bounds=bounds))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,11 +41,11 @@ class SolverOptions:
     n_save: output times of `simulate`. Declared like the Params fields."""
 
     method: str = _option("tsit5", "-", tuple(SOLVERS))
-    rtol: float = _option(1e-6, "-", "pos")
-    atol: float = _option(1e-9, "-", "pos")
-    t_max: float = _option(10e-3, "s", "pos")
-    max_steps: int = _option(16384, "-", "int_pos")
-    n_save: int = _option(2001, "-", "int_pos")
+    rtol: float = _option(1e-6, "-", "pos", (1e-14, 0.5))
+    atol: float = _option(1e-9, "-", "pos", (1e-20, 1.0))
+    t_max: float = _option(10e-3, "s", "pos", (1e-9, 10.0))
+    max_steps: int = _option(16384, "-", "int_pos", (1, INT32_MAX))
+    n_save: int = _option(2001, "-", "int_pos", (2, INT32_MAX))
 
 
 # Each section of a scenario file and the class whose fields declare its keys
@@ -65,6 +68,11 @@ SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
     for section, cls in SECTIONS.items()
 }
 _FIELDS = {(section, key): f.name for section, cls in SECTIONS.items() for key, f in _declared(cls).items()}
+# The accepted range (lo, hi) of each key [SI, inclusive], from the same
+# declarations (None: the rule alone, for switches and strings)
+BOUNDS: dict[str, dict[str, tuple[float, float] | None]] = {
+    section: {key: f.metadata.get("bounds") for key, f in _declared(cls).items()} for section, cls in SECTIONS.items()
+}
 
 
 def field_name(section: str, key: str) -> str:
@@ -107,28 +115,37 @@ def _split_suffix(section: str, key: str) -> tuple[str, float]:
         base = key[: -len(suffix)]
         if key.endswith(suffix) and base in SCHEMA[section] and SCHEMA[section][base][0] == unit:
             return base, factor
-    raise ConfigError(f"unknown key '{section}.{key}' (known: {', '.join(SCHEMA[section])})")
+    raise ConfigError(f"unknown key {excerpt(f'{section}.{key}')} (known: {', '.join(SCHEMA[section])})")
 
 
 def _is_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
-def _check(section: str, key: str, value, factor: float):
-    """Validate one value and convert it to SI; raise ConfigError naming the key."""
+def _check(section: str, key: str, value, factor: float, given: str | None = None):
+    """Validate one value and convert it to SI; raise ConfigError naming the
+    key (and `given`, the key as written, where a unit suffix converted it)."""
     name = f"{section}.{key}"
     unit, rule = SCHEMA[section][key]
+    bounds = BOUNDS[section][key]
     if rule == "bool":
         if not isinstance(value, bool):
-            raise ConfigError(f"{name} must be true or false, got {value!r}")
+            raise ConfigError(f"{name} must be true or false, got {excerpt(value)}")
         return value
     if isinstance(rule, tuple):
-        if value not in rule:
-            raise ConfigError(f"{name} must be one of {', '.join(rule)}, got {value!r}")
+        if not isinstance(value, str) or value not in rule:
+            raise ConfigError(f"{name} must be one of {', '.join(rule)}, got {excerpt(value)}")
         return value
     if rule == "int_pos":
+        lo, hi = bounds
+        if isinstance(value, float) and value.is_integer():  # 1e4 or a swept 100.0: an integer written as a float
+            if not lo <= value <= hi:
+                raise ConfigError(f"{name} must be an integer in [{lo}, {hi}], got {value:g}")
+            value = int(value)
         if not (isinstance(value, int) and not isinstance(value, bool)) or value <= 0:
-            raise ConfigError(f"{name} must be a positive integer, got {value!r}")
+            raise ConfigError(f"{name} must be a positive integer, got {excerpt(value)}")
+        if not lo <= value <= hi:
+            raise ConfigError(f"{name} must be an integer in [{lo}, {hi}], got {excerpt(value)}")
         return value
     is_list = isinstance(value, list)
     if is_list and not (section == "circuit"):
@@ -138,10 +155,16 @@ def _check(section: str, key: str, value, factor: float):
     items = value if is_list else [value]
     if is_list and not items:
         raise ConfigError(f"{name} must not be empty")
+    if is_list and len(items) > P.MAX_MODULES:
+        raise ConfigError(f"{name} has {len(items)} values; a circuit has at most {P.MAX_MODULES} modules")
     for v in items:
         if not _is_number(v):
-            raise ConfigError(f"{name} must be a number [{unit}], got {v!r}")
-        if not math.isfinite(v):
+            raise ConfigError(f"{name} must be a number [{unit}], got {excerpt(v)}")
+        try:
+            finite = math.isfinite(v)
+        except OverflowError:  # an integer beyond float64 (TOML allows any)
+            raise ConfigError(f"{name} = {excerpt(v)} is beyond any float64 [{unit}]") from None
+        if not finite:
             raise ConfigError(f"{name} must be finite, got {v!r}")
     items = [float(v) * factor for v in items]
     checks = {
@@ -156,7 +179,18 @@ def _check(section: str, key: str, value, factor: float):
         if not ok(v):
             raise ConfigError(f"{name} {message} [{unit}], got {v:g}")
     if rule == "times" and any(b < a for a, b in zip(items, items[1:])):
-        raise ConfigError(f"{name} must be in non-decreasing order, got {items}")
+        raise ConfigError(f"{name} must be in non-decreasing order, got {excerpt(items)}")
+    if bounds is not None:
+        lo, hi = bounds
+        for v in items:
+            if not lo <= v <= hi:
+                where = "the range the model accepts (docs/model.md, Accepted ranges)"
+                if given and given != key:  # say it in the unit the key was given in
+                    raise ConfigError(
+                        f"{section}.{given} must lie in [{lo / factor:g}, {hi / factor:g}] ({name} in "
+                        f"[{lo:g}, {hi:g}] {unit}, {where}), got {v / factor:g}"
+                    )
+                raise ConfigError(f"{name} must lie in [{lo:g}, {hi:g}] {unit}, {where}, got {v:g}")
     return items if is_list else items[0]
 
 
@@ -167,7 +201,7 @@ def merge(base: dict, update: dict, source: str) -> dict:
         raise ConfigError(f"{source}: expected a table of sections")
     for section, table in update.items():
         if section not in SCHEMA:
-            raise ConfigError(f"{source}: unknown section [{section}] (known: {', '.join(SCHEMA)})")
+            raise ConfigError(f"{source}: unknown section [{excerpt(section)[1:-1]}] (known: {', '.join(SCHEMA)})")
         if not isinstance(table, dict):
             raise ConfigError(f"{source}: [{section}] must be a table of keys")
         seen: dict[str, str] = {}
@@ -176,31 +210,127 @@ def merge(base: dict, update: dict, source: str) -> dict:
             if base_key in seen:
                 raise ConfigError(f"{source}: {section}.{base_key} given twice (as {seen[base_key]} and {key})")
             seen[base_key] = key
-            out[section][base_key] = _check(section, base_key, value, factor)
+            out[section][base_key] = _check(section, base_key, value, factor, key)
     return out
 
 
+SPEED_OF_LIGHT = 299_792_458.0  # [m/s]
+
+# The keys that `cross_check` reads: a --vary draw of any of them is checked
+# launch by launch (jaxrail.studies.sampling.validate_inputs)
+CROSS_KEYS = frozenset(
+    {
+        "friction.mu_s", "friction.mu_d", "armature.eps", "armature.a", "armature.m", "launcher.d0",
+        "taper.Delta_d", "contact.Delta_f", "contact.Delta_r", "contact.k_f", "contact.k_r", "hump.A_h",
+        "circuit.C", "circuit.U0", "start.x0", "start.theta0", "start.v_x0", "start.omega0",
+    }
+)  # fmt: skip
+
+
+def cross_check(get, n: int) -> tuple[int, str] | None:
+    """The bounds that tie keys together (docs/model.md, Accepted ranges),
+    for n launches at once: `get(section, key)` gives a key's SI values as a
+    float array of shape (n,), circuit keys (n, K). Returns (the first
+    launch that breaks a rule, the message naming the keys and the bound),
+    or None. `_check_consistency` runs it on one scenario and
+    `jaxrail.studies.sampling.validate_inputs` on the drawn inputs, so the
+    rules are stated once."""
+
+    def first(bad) -> int | None:
+        bad = np.asarray(bad).reshape(n, -1).any(axis=1)
+        return int(np.argmax(bad)) if bad.any() else None
+
+    def at(a, j):
+        return float(np.asarray(a).reshape(n, -1)[j].max()) if np.ndim(a) else float(a)
+
+    mu_s, mu_d = get("friction", "mu_s"), get("friction", "mu_d")
+    if (j := first(mu_d > mu_s)) is not None:
+        return j, f"friction.mu_d must not exceed friction.mu_s ({at(mu_d, j):g} > {at(mu_s, j):g})"
+    a, eps = get("armature", "a"), get("armature", "eps")
+    if (j := first(eps >= a)) is not None:
+        return j, (
+            f"armature.eps ({at(eps, j):g} m) must be smaller than armature.a ({at(a, j):g} m) "
+            "(front contact ahead of the mass centre, M4)"
+        )
+    if (j := first(eps <= -a)) is not None:
+        return j, (
+            f"armature.eps ({at(eps, j):g} m) must be larger than -armature.a ({-at(a, j):g} m) "
+            "(rear contact behind the mass centre, M4)"
+        )
+    d0 = get("launcher", "d0")
+    for section, key, what in (
+        ("taper", "Delta_d", "a rail moved inward by d0 or more closes the bore"),
+        ("contact", "Delta_f", "an interference of d0 or more puts the contact through the rail"),
+        ("contact", "Delta_r", "an interference of d0 or more puts the contact through the rail"),
+        ("hump", "A_h", "a hump of d0 or more closes the bore"),
+    ):
+        v = get(section, key)
+        if (j := first(np.abs(v) >= d0)) is not None:
+            return j, (
+                f"{section}.{key} ({at(v, j):g} m) must be smaller than launcher.d0 ({at(d0, j):g} m) "
+                f"in magnitude: {what}"
+            )
+    # the start inside the bore: the mass centre and the front and rear contact
+    # points (x - eta sin theta, M4) within the rails' half spacing d0
+    x0, theta0 = get("start", "x0"), get("start", "theta0")
+    eta_f, eta_r = a - eps, -(a + eps)
+    widest = np.maximum(
+        np.abs(x0), np.maximum(np.abs(x0 - eta_f * np.sin(theta0)), np.abs(x0 - eta_r * np.sin(theta0)))
+    )
+    if (j := first(widest >= d0)) is not None:
+        return j, (
+            f"start.x0 = {at(x0, j):g} m with start.theta0 = {at(theta0, j):g} rad puts the armature's contacts "
+            f"at |x| = {at(widest, j):g} m, outside the bore: they must stay within launcher.d0 = {at(d0, j):g} m "
+            "of the axis (the rails' half spacing)"
+        )
+    # the start's lateral speed at the contacts: with more, the armature's
+    # kinetic energy would carry a contact spring past the rail face
+    # (m v^2 / 2 = k delta^2 / 2 with delta = d0, on the softer spring)
+    v_x0, omega0 = get("start", "v_x0"), get("start", "omega0")
+    m = get("armature", "m")
+    k_min = np.minimum(get("contact", "k_f"), get("contact", "k_r"))
+    v_contact = np.abs(v_x0) + np.maximum(np.abs(eta_f), np.abs(eta_r)) * np.abs(omega0)
+    v_limit = d0 * np.sqrt(k_min / m)
+    if (j := first(v_contact >= v_limit)) is not None:
+        return j, (
+            f"start.v_x0 = {at(v_x0, j):g} m/s and start.omega0 = {at(omega0, j):g} rad/s move the contacts "
+            f"sideways at {at(v_contact, j):g} m/s; from d0 sqrt(min(k_f, k_r) / m) = {at(v_limit, j):g} m/s on, "
+            "the armature's kinetic energy drives a contact past the rail face"
+        )
+    # the speed the stored energy sum C U0^2 / 2 could give the armature
+    energy = 0.5 * np.sum(get("circuit", "C") * get("circuit", "U0") ** 2, axis=-1)
+    v_max = np.sqrt(2.0 * energy / m)
+    if (j := first(v_max >= SPEED_OF_LIGHT)) is not None:
+        return j, (
+            f"the stored energy sum C U0^2 / 2 = {at(energy, j):g} J would give the armature up to "
+            f"sqrt(2 E / m) = {at(v_max, j):g} m/s, beyond the speed of light: the model is Newtonian "
+            "(lower circuit.U0 or circuit.C, or raise armature.m)"
+        )
+    return None
+
+
 def _check_consistency(cfg: dict) -> None:
-    """Cross-key checks: module arrays of one length K, physical pairs."""
+    """Cross-key checks: module arrays of one length K, then `cross_check`."""
     circuit = cfg["circuit"]
     k = len(circuit["t_trigger"])
     for key in ("C", "U0", "L_k", "R_k"):
         v = circuit[key]
         if isinstance(v, list) and len(v) != k:
             raise ConfigError(f"circuit.{key} has {len(v)} values but circuit.t_trigger defines {k} modules")
-    if cfg["friction"]["mu_d"] > cfg["friction"]["mu_s"]:
-        raise ConfigError("friction.mu_d must not exceed friction.mu_s")
-    arm = cfg["armature"]
-    if arm["eps"] >= arm["a"]:
-        raise ConfigError("armature.eps must be smaller than armature.a (front contact ahead of the mass centre)")
-    if abs(cfg["taper"]["Delta_d"]) >= cfg["launcher"]["d0"]:
-        raise ConfigError("taper.Delta_d must be smaller than launcher.d0 in magnitude")
+
+    def get(section, key):
+        v = np.asarray(cfg[section][key], dtype=float)
+        return np.broadcast_to(v, (1, k)) if section == "circuit" else v.reshape(1)
+
+    broken = cross_check(get, 1)
+    if broken is not None:
+        raise ConfigError(broken[1])
 
 
 def parse_override(text: str) -> dict:
     """`section.key=value` (value in TOML syntax, bare words as strings) -> dict."""
     if "=" not in text or "." not in text.split("=", 1)[0]:
-        raise ConfigError(f"--set expects section.key=value, got {text!r}")
+        raise ConfigError(f"--set expects section.key=value, got {excerpt(text)}")
     path, raw = text.split("=", 1)
     section, key = path.strip().split(".", 1)
     try:
@@ -315,6 +445,18 @@ def _toml_value(v) -> str:
 def units() -> dict:
     """{section: {key: unit}} for every key of the schema."""
     return {s: {k: u for k, (u, _) in keys.items()} for s, keys in SCHEMA.items()}
+
+
+def bounds() -> dict:
+    """{section: {key: [lo, hi]}} [SI] for every numeric key (docs/model.md,
+    Accepted ranges; the fractions [0, 1] by their rule)."""
+    out: dict[str, dict] = {}
+    for section, keys in SCHEMA.items():
+        for key, (_, rule) in keys.items():
+            b = BOUNDS[section][key] or ((0.0, 1.0) if rule == "frac" else None)
+            if b is not None:
+                out.setdefault(section, {})[key] = list(b)
+    return out
 
 
 def example(no: int) -> Scenario:

@@ -15,6 +15,8 @@ import xarray as xr
 
 from jaxrail.studies.ensemble import Ensemble
 
+MAX_POINTS = 1000  # values of one --sweep (each an ensemble)
+
 
 def split_values(text: str) -> list[str]:
     """Split `v1,v2,...` on the commas outside parentheses, so that
@@ -28,31 +30,50 @@ def split_values(text: str) -> list[str]:
         else:
             cur += ch
     parts.append(cur.strip())
-    if any(not p for p in parts):
-        from jaxrail.errors import ConfigError
+    from jaxrail.errors import ConfigError, excerpt
 
-        raise ConfigError(f"--sweep: empty value in {text!r}")
+    if len(parts) > MAX_POINTS:
+        raise ConfigError(f"--sweep: {len(parts)} values; a sweep has at most {MAX_POINTS} points")
+    if any(not p for p in parts):
+        raise ConfigError(f"--sweep: empty value in {excerpt(text)}")
     return parts
 
 
 def parse_sweep(text: str) -> tuple[str, list]:
     """`section.key=v1,v2,...` -> (key, values). Numbers sweep a scenario key;
     distributions (`normal(0,0.05),normal(0,0.1)`) sweep a varied input."""
-    from jaxrail.errors import ConfigError
+    from jaxrail.errors import ConfigError, excerpt
 
     if "=" not in text:
-        raise ConfigError(f"--sweep expects section.key=v1,v2,..., got {text!r}")
+        raise ConfigError(f"--sweep expects section.key=v1,v2,..., got {excerpt(text)}")
     key, rhs = (s.strip() for s in text.split("=", 1))
     values: list = []
     for v in split_values(rhs):
         if re.search(r"\(", v):
             values.append(v)
-        else:
-            try:
-                values.append(float(v))
-            except ValueError:
-                raise ConfigError(f"--sweep {key}: {v!r} is neither a number nor a distribution") from None
+            continue
+        number = _number(v)  # an integer stays one: integer keys (solver.max_steps) can be swept
+        if number is None:
+            raise ConfigError(f"--sweep {key}: {excerpt(v)} is neither a number nor a distribution")
+        values.append(number)
     return key, values
+
+
+def _number(text: str) -> int | float | None:
+    """A number written as TOML writes it (`100`, `1e-3`, `1_000`), or as
+    Python's float() reads it; None otherwise."""
+    import tomllib
+
+    try:
+        value = tomllib.loads(f"v = {text}")["v"]
+    except (tomllib.TOMLDecodeError, ValueError):
+        value = None
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return value
+    try:
+        return float(text)
+    except ValueError:
+        return None
 
 
 def sweep(
@@ -126,7 +147,7 @@ def _finished_sweep(path: Path, points, key, values, n, seed, options, t0):
     ds = load_ensemble(path)
     kw = {k: options[k] for k in ("default_starts", "lanes", "thresholds") if k in options}
     expected = [make_spec(sc, seed, vary, **kw).config_hash() for sc, vary in points]
-    labels = [v if isinstance(v, str) else float(v) for v in values]
+    labels = _labels(values)
     same = (
         ds.attrs.get("sweep_key") == key
         and json.loads(ds.attrs.get("sweep_values_json", "null")) == labels
@@ -137,6 +158,12 @@ def _finished_sweep(path: Path, points, key, values, n, seed, options, t0):
     if ds.sizes["launch"] != n:
         raise ResumeError(f"{path} holds {ds.sizes['launch']} launches per point, not {n}")
     return Ensemble(ds, 0, time.perf_counter() - t0, path)
+
+
+def _labels(values) -> list:
+    """The sweep's values as its file records them: distributions as text,
+    integers as integers, other numbers as floats."""
+    return [v if isinstance(v, (str, int)) and not isinstance(v, bool) else float(v) for v in values]
 
 
 def _same_key(v, key: str) -> bool:
@@ -150,7 +177,7 @@ def combine_points(datasets, key: str, values) -> xr.Dataset:
     """Per-point ensemble datasets on a new `point` dimension."""
     hashes = [d.attrs["config_hash"] for d in datasets]
     combined = xr.concat(datasets, dim="point", combine_attrs="drop_conflicts", data_vars="all", coords="minimal")
-    labels = [v if isinstance(v, str) else float(v) for v in values]
+    labels = _labels(values)
     coord = np.array(labels, dtype=object if any(isinstance(v, str) for v in labels) else float)
     combined = combined.assign_coords(sweep_value=("point", coord.astype(str) if coord.dtype == object else coord))
     combined.attrs.update(

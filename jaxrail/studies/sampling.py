@@ -31,8 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.special
 
-from jaxrail.errors import ConfigError
-from jaxrail.scenario.config import SCHEMA, Scenario, _check_consistency, _split_suffix, merge
+from jaxrail.errors import ConfigError, excerpt
+from jaxrail.scenario.config import CROSS_KEYS, SCHEMA, Scenario, _split_suffix, cross_check, merge
 
 KINDS = {"normal": ("mean", "std"), "uniform": ("low", "high"), "lognormal": ("median", "sigma"), "fixed": ("value",)}
 
@@ -78,17 +78,18 @@ class Distribution:
 
     def transform(self, u: np.ndarray) -> np.ndarray:
         """Map uniform variates u in (0, 1) to this distribution (elementwise)."""
-        if self.kind == "fixed":
-            return np.full(u.shape, self.args[0])
-        if self.kind == "uniform":
-            low, high = self.args
-            return low + (high - low) * u
-        z = scipy.special.ndtri(u)
-        if self.kind == "normal":
-            mean, std = self.args
-            return mean + std * z
-        median, sigma = self.args
-        return median * np.exp(sigma * z)
+        with np.errstate(over="ignore", invalid="ignore"):  # an overflowing draw is inf, refused by validate_inputs
+            if self.kind == "fixed":
+                return np.full(u.shape, self.args[0])
+            if self.kind == "uniform":
+                low, high = self.args
+                return low + (high - low) * u
+            z = scipy.special.ndtri(u)
+            if self.kind == "normal":
+                mean, std = self.args
+                return mean + std * z
+            median, sigma = self.args
+            return median * np.exp(sigma * z)
 
 
 def parse_distribution(text: str) -> Distribution:
@@ -96,10 +97,10 @@ def parse_distribution(text: str) -> Distribution:
 
     Raises ConfigError naming the key or the argument that is wrong."""
     if "=" not in text:
-        raise ConfigError(f"--vary expects section.key=dist(...), got {text!r}")
+        raise ConfigError(f"--vary expects section.key=dist(...), got {excerpt(text)}")
     path, rhs = (s.strip() for s in text.split("=", 1))
     if path.count(".") != 1:
-        raise ConfigError(f"--vary expects section.key=dist(...), got {text!r}")
+        raise ConfigError(f"--vary expects section.key=dist(...), got {excerpt(text)}")
     section, raw_key = path.split(".")
     if section not in SCHEMA or section == "solver":
         known = ", ".join(s for s in SCHEMA if s != "solver")
@@ -121,15 +122,17 @@ def parse_distribution(text: str) -> Distribution:
         raise ConfigError(f"--vary {path}: unknown distribution '{kind}' (known: {', '.join(KINDS)})")
     names = KINDS[kind]
     if len(arg_texts) != len(names):
-        raise ConfigError(f"--vary {path}: {kind} takes {len(names)} argument(s) ({', '.join(names)}), got {rhs!r}")
+        raise ConfigError(
+            f"--vary {path}: {kind} takes {len(names)} argument(s) ({', '.join(names)}), got {excerpt(rhs)}"
+        )
     values = []
     for name, a in zip(names, arg_texts):
         try:
             v = float(a)
         except ValueError:
-            raise ConfigError(f"--vary {path}: {kind} {name} must be a number, got {a!r}") from None
+            raise ConfigError(f"--vary {path}: {kind} {name} must be a number, got {excerpt(a)}") from None
         if not math.isfinite(v):
-            raise ConfigError(f"--vary {path}: {kind} {name} must be finite, got {a!r}")
+            raise ConfigError(f"--vary {path}: {kind} {name} must be finite, got {excerpt(a)}")
         values.append(v)
     if kind == "normal" and values[1] < 0:
         raise ConfigError(f"--vary {path}: normal std must be >= 0, got {values[1]:g}")
@@ -155,7 +158,7 @@ def resolve_distributions(vary=(), default_starts: bool = True) -> tuple[Distrib
     for v in vary:
         d = v if isinstance(v, Distribution) else parse_distribution(v)
         if d.name in declared:
-            raise ConfigError(f"--vary {d.name} given twice ({declared[d.name].spec!r} and {d.spec!r})")
+            raise ConfigError(f"--vary {d.name} given twice ({excerpt(declared[d.name].spec)} and {excerpt(d.spec)})")
         declared[d.name] = d
     out = {d.name: d for d in map(parse_distribution, DEFAULT_START_SPECS)} if default_starts else {}
     out.update(declared)
@@ -204,28 +207,21 @@ def sample_inputs(distributions, seed: int, indices) -> dict[str, np.ndarray]:
     return {d.name: d.transform(u[:, b]) for b, d in enumerate(distributions)}
 
 
-# Keys that enter the scenario's cross-key checks (config._check_consistency).
-_CROSS_CHECKED = {"friction.mu_s", "friction.mu_d", "armature.eps", "armature.a", "taper.Delta_d", "launcher.d0"}
-
-
 def validate_inputs(scenario: Scenario, inputs: dict[str, np.ndarray], indices=None) -> None:
     """Check the drawn values with the scenario schema's own rules (sign,
-    range, cross-key consistency); raise ConfigError naming the key and the
-    first launch whose draw is not physical. The single-key rules are
-    intervals, so a key's smallest and largest draws decide them; the
-    cross-key checks run per launch only when a key they read is varied."""
+    accepted range, the cross-key bounds of `config.cross_check`); raise
+    ConfigError naming the key and the first launch whose draw is not
+    physical. The single-key rules are intervals, so a key's smallest and
+    largest draws decide them; the cross-key bounds are evaluated for every
+    launch at once (NumPy), when a key they read is varied."""
     if not inputs:
         return
     n = len(next(iter(inputs.values())))
     indices = np.arange(n) if indices is None else np.asarray(indices)
     base = scenario.config
 
-    def check(update: dict, a: int) -> None:
-        try:
-            _check_consistency(merge(base, update, f"launch {indices[a]}"))
-        except ConfigError as e:
-            drawn = ", ".join(f"{s}.{k}={v:g}" for s, t in update.items() for k, v in t.items())
-            raise ConfigError(f"--vary: launch {indices[a]} drew {drawn}, not physical: {e}") from None
+    def drawn(a: int, names) -> str:
+        return ", ".join(f"{name}={float(inputs[name][a]):g}" for name in names)
 
     for name, values in inputs.items():
         bad = ~np.isfinite(values)
@@ -233,14 +229,27 @@ def validate_inputs(scenario: Scenario, inputs: dict[str, np.ndarray], indices=N
             raise ConfigError(f"--vary {name}: launch {indices[int(np.argmax(bad))]} drew a non-finite value")
         section, key = name.split(".")
         for a in (int(np.argmin(values)), int(np.argmax(values))):
-            check({section: {key: float(values[a])}}, a)
-    if _CROSS_CHECKED & set(inputs):
-        for a in range(n):
-            update: dict[str, dict] = {}
-            for name, values in inputs.items():
-                section, key = name.split(".")
-                update.setdefault(section, {})[key] = float(values[a])
-            check(update, a)
+            try:
+                merge(base, {section: {key: float(values[a])}}, f"launch {indices[a]}")
+            except ConfigError as e:
+                raise ConfigError(f"--vary: launch {indices[a]} drew {drawn(a, [name])}, not physical: {e}") from None
+    if not CROSS_KEYS & set(inputs):
+        return
+    k = len(base["circuit"]["t_trigger"])
+
+    def get(section, key):
+        name = f"{section}.{key}"
+        if name in inputs:
+            v = np.asarray(inputs[name], dtype=float)
+            return np.broadcast_to(v[:, None], (n, k)) if section == "circuit" else v
+        v = np.asarray(base[section][key], dtype=float)
+        return np.broadcast_to(v, (n, k)) if section == "circuit" else np.broadcast_to(v, (n,))
+
+    broken = cross_check(get, n)
+    if broken is not None:
+        a, message = broken
+        names = sorted(CROSS_KEYS & set(inputs))
+        raise ConfigError(f"--vary: launch {indices[a]} drew {drawn(a, names)}, not physical: {message}")
 
 
 def apply_inputs(params, start, inputs: dict[str, np.ndarray]):

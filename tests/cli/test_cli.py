@@ -49,6 +49,7 @@ def test_config_show_json_lists_every_default_with_units(capsys):
     obj = json.loads(capsys.readouterr().out)
     assert obj["config"]["hump"]["rails"] == "both"
     assert obj["units"]["armature"]["J"] == "kg m^2"
+    assert obj["bounds"]["start"]["theta0"] == [-0.1, 0.1] and obj["bounds"]["friction"]["mu_s"] == [0, 1]
     assert set(obj["config"]) == set(obj["units"])
     for section, keys in obj["config"].items():
         assert set(keys) == set(obj["units"][section])

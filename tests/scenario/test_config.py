@@ -38,6 +38,25 @@ BAD = [
     ("[launcher]\nL_b = [3.0]\n", "launcher.L_b must be a number, got a list"),
     ("armature = 3\n", "[armature] must be a table"),
     ("[armature\nm = 1\n", "not valid TOML"),
+    # issue 14, items 4 and 6: every key bounded by what the model can represent
+    ("[circuit]\nU0 = 1e308\n", "circuit.U0 must lie in [0, 1e+06] V"),
+    ("[start]\nx0 = 1\n", "outside the bore: they must stay within launcher.d0 = 0.025 m"),
+    ("[start]\nx0_mm = 24.5\ntheta0_deg = 5\n", "outside the bore"),
+    ("[start]\ntheta0_deg = 1e308\n", "start.theta0_deg must lie in [-5.72958, 5.72958]"),
+    ("[armature]\nm = 1e308\n", "armature.m must lie in [1e-06, 1000] kg"),
+    ("[armature]\neps = -0.02\n", "armature.eps (-0.02 m) must be larger than -armature.a"),
+    ("[contact]\nDelta_r = 0.03\n", "contact.Delta_r (0.03 m) must be smaller than launcher.d0"),
+    ("[hump]\nA_h_mm = -30\n", "hump.A_h (-0.03 m) must be smaller than launcher.d0"),
+    ("[start]\nv_x0 = 1e3\n", "drives a contact past the rail face"),
+    ("[circuit]\nC = 10\nU0 = 1e6\n[armature]\nm = 1e-6\n", "beyond the speed of light"),
+    ("[circuit]\nU0 = 1" + "0" * 400 + "\n", "circuit.U0 = 1000000"),
+    ("[circuit]\nU0 = 1" + "0" * 400 + "\n", "is beyond any float64 [V]"),
+    ("[solver]\nmax_steps = 100000000000000000000\n", "solver.max_steps must be an integer in [1, 2147483647]"),
+    ("[solver]\nmax_steps = 1e20\n", "solver.max_steps must be an integer in [1, 2147483647], got 1e+20"),
+    ("[solver]\nrtol = 1e-300\n", "solver.rtol must lie in [1e-14, 0.5]"),
+    ("[solver]\nn_save = 1\n", "solver.n_save must be an integer in [2, 2147483647]"),
+    ("[circuit]\nt_trigger = [" + "0.0, " * 300 + "0.0]\n", "a circuit has at most 256 modules"),
+    ('[hump]\nrails = "' + "x" * 10**6 + '"\n', "(1000000 characters)"),
 ]
 
 
@@ -46,7 +65,7 @@ def test_bad_input_is_rejected_naming_the_key(tmp_path, text, message):
     with pytest.raises(ConfigError) as err:
         load_scenario(config=_write(tmp_path, text))
     assert message in str(err.value)
-    assert "\n" not in str(err.value)
+    assert "\n" not in str(err.value) and len(str(err.value)) < 400
 
 
 def test_missing_file_and_bad_override():
@@ -110,3 +129,27 @@ def test_examples_are_the_papers_set_ups():
         assert float(e[no].params.taper.Delta_d) == pytest.approx(dd) and e[no].params.wear.enabled
     for no in (1, 2, 3):
         assert not e[no].params.wear.enabled and float(e[no].params.taper.Delta_d) == 0.0
+
+
+def test_every_number_has_bounds_that_hold_its_default():
+    """Item 4's mechanism: each numeric key declares its accepted range once
+    (jaxrail.physics.params, SolverOptions); the defaults and every example
+    lie inside it, and docs/model.md's table states each range."""
+    from pathlib import Path
+
+    from jaxrail.scenario.config import BOUNDS, SCHEMA, defaults
+
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "model.md").read_text()
+    d = defaults()
+    for section, keys in SCHEMA.items():
+        for key, (_unit, rule) in keys.items():
+            if rule == "bool" or isinstance(rule, tuple):
+                continue
+            if rule == "frac":
+                continue  # [0, 1] by the rule
+            lo, hi = BOUNDS[section][key]
+            values = d[section][key] if isinstance(d[section][key], list) else [d[section][key]]
+            assert all(lo <= v <= hi for v in values), (section, key)
+            assert f"| `{section}.{key}` | {lo:g} | {hi:g} |" in doc, (section, key)
+    for no in range(1, 12):
+        jaxrail.example(no)  # each loads through the same checks

@@ -1,5 +1,6 @@
 """Declared input distributions and seeded sampling (jaxrail.studies.sampling)."""
 
+import json
 import math
 
 import numpy as np
@@ -128,6 +129,26 @@ def test_validation_rejects_non_physical_draws():
     validate_inputs(sc, sample_inputs(resolve_distributions(), 0, np.arange(200)))
 
 
+@pytest.mark.parametrize(
+    "spec, words",
+    [
+        ("start.x0=normal(0,1e308)", "start.x0: launch .* drew a non-finite value"),
+        ("start.x0_mm=uniform(-30,30)", r"launch \d+ drew .*start\.x0=.*outside the bore"),
+        ("start.theta0_deg=normal(0,30)", r"start\.theta0 must lie in \[-0\.1, 0\.1\] rad"),
+        ("armature.m=lognormal(1e300,1)", "armature.m must lie in"),
+        ("start.v_x0=uniform(-500,500)", "drives a contact past the rail face"),
+    ],
+)
+def test_draws_are_held_to_the_bounds_of_the_scenario_keys(spec, words):
+    """Issue 14, item 4: a --vary draw meets the same bounds as --set (one
+    mechanism), the cross-key ones launch by launch."""
+    sc = load_scenario(example=4)
+    dists = resolve_distributions([spec])
+    with pytest.raises(ConfigError, match=words) as err:
+        validate_inputs(sc, sample_inputs(dists, 0, np.arange(500)))
+    assert "\n" not in str(err.value)
+
+
 def test_apply_inputs_sets_the_varied_leaves():
     sc = load_scenario(example=8)
     inputs = {
@@ -143,3 +164,33 @@ def test_apply_inputs_sets_the_varied_leaves():
     assert params.circuit.U0.shape == (2, 12)
     np.testing.assert_array_equal(params.circuit.U0[:, 5], inputs["circuit.U0"])
     np.testing.assert_array_equal(params.launcher.L_b, np.full(2, 3.0))
+
+
+def test_integer_keys_can_be_swept(monkeypatch):
+    """Issue 14, item 17: `--sweep solver.max_steps=100,200` sweeps integers
+    (parsed as TOML parses them), each point's scenario holds the integer,
+    and the file records [100, 200]."""
+    import xarray as xr
+
+    from jaxrail.studies import ensemble
+    from jaxrail.studies.parameter_sweep import parse_sweep, sweep
+
+    key, values = parse_sweep("solver.max_steps=100,200")
+    assert key == "solver.max_steps" and values == [100, 200] and all(type(v) is int for v in values)
+    assert parse_sweep("friction.mu_d=0.04,6e-2")[1] == [0.04, 0.06]
+    seen = []
+
+    def fake_run_ensemble(scenario, n, seed, vary, **kw):
+        seen.append(scenario.config["solver"]["max_steps"])
+        ds = xr.Dataset({"result": ("launch", np.zeros(n, np.int8))})
+        ds.attrs.update(config_hash=str(len(seen)), config_json=json.dumps(scenario.config))
+        return ensemble.Ensemble(ds, n, 0.0, None)
+
+    monkeypatch.setattr(ensemble, "run_ensemble", fake_run_ensemble)
+    out = sweep(load_scenario(example=4), key, values, 2, progress=False)
+    assert seen == [100, 200] and all(type(v) is int for v in seen)
+    assert json.loads(out.dataset.attrs["sweep_values_json"]) == [100, 200]
+    # an integral float is that integer; a fraction is not
+    assert load_scenario(overrides=[{"solver": {"max_steps": 100.0}}]).config["solver"]["max_steps"] == 100
+    with pytest.raises(ConfigError, match="positive integer"):
+        load_scenario(overrides=["solver.max_steps=100.5"])
