@@ -1,7 +1,7 @@
 """The package's layers: each module imports only modules of lower layers or
 of its own subpackage, and the import graph has no cycle (issue 13).
 
-Layers, lowest first: errors, _version, _accel (0) < physics (1) < solve,
+Layers, lowest first: errors, _version, _files, _accel (0) < physics (1) < solve,
 scenario (2) < io (3) < studies, fitting (4) < cli (5). Function-level
 imports count as much as module-level ones: a lazy import is still a
 dependency.
@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parent.parent / "jaxrail"
-RANK = {"errors": 0, "_version": 0, "_accel": 0, "physics": 1, "solve": 2, "scenario": 2, "io": 3}
+RANK = {"errors": 0, "_version": 0, "_files": 0, "_accel": 0, "physics": 1, "solve": 2, "scenario": 2, "io": 3}
 RANK.update(studies=4, fitting=4, cli=5)
 
 

@@ -26,8 +26,8 @@ from pathlib import Path
 import numpy as np
 from scipy.integrate import cumulative_trapezoid
 
-from jaxrail.errors import DiagnosticsError
-from jaxrail.io.files import write_text
+from jaxrail.errors import DiagnosticsError, excerpt
+from jaxrail.io.files import read_text_checked, write_text
 
 CURRENT_HEADER = ("time_s", "current_A")
 ARRIVAL_HEADER = ("position_m", "arrival_time_s")
@@ -85,36 +85,44 @@ class BdotTraces:
 # --------------------------------------------------------------------------
 
 
+MAX_CSV_BYTES = 128 << 20  # a diagnostics CSV larger than this is refused (`read_text_checked`)
+MAX_CSV_COLUMNS = 1024
+
+
 def _read_csv(path: str | Path) -> tuple[list[str], np.ndarray]:
-    """(header names, rows as a float array (n, ncol)) of a CSV file."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise DiagnosticsError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise DiagnosticsError(f"{path}: is a directory, expected a CSV file") from None
-    except UnicodeDecodeError:
-        raise DiagnosticsError(f"{path}: not a text file") from None
-    lines = text.splitlines()
-    header_at = next((j for j, line in enumerate(lines) if line.strip() and not line.lstrip().startswith("#")), None)
-    if header_at is None:
+    """(header names, rows as a float array (n, ncol)) of a CSV file, read
+    with `jaxrail.io.files.read_text_checked` (a regular file of at most
+    MAX_CSV_BYTES, UTF-8, a byte-order mark dropped); messages quote at most
+    a short excerpt of a bad line."""
+    import array
+    import io
+
+    text = read_text_checked(path, "CSV file", MAX_CSV_BYTES, DiagnosticsError)
+    lines = enumerate(io.StringIO(text, newline=None), start=1)  # lazily, any line ending
+    header = None
+    for _, line in lines:
+        if line.strip() and not line.lstrip().startswith("#"):
+            header = [h.strip() for h in line.split(",", MAX_CSV_COLUMNS)]
+            break
+    if header is None:
         raise DiagnosticsError(f"{path}: empty file (expected a header line and data rows)")
-    header = [h.strip() for h in lines[header_at].split(",")]
-    rows = []
-    for j in range(header_at + 1, len(lines)):
-        line = lines[j].strip()
+    if len(header) > MAX_CSV_COLUMNS:
+        raise DiagnosticsError(f"{path}: the header has more than {MAX_CSV_COLUMNS} columns")
+    values = array.array("d")
+    for j, raw in lines:
+        line = raw.strip()
         if not line or line.startswith("#"):
             continue
-        cells = line.split(",")
+        cells = line.split(",", len(header))
         if len(cells) != len(header):
-            raise DiagnosticsError(f"{path}:{j + 1}: {len(cells)} values, but the header has {len(header)} columns")
+            count = line.count(",") + 1
+            raise DiagnosticsError(f"{path}:{j}: {count} values, but the header has {len(header)} columns")
         try:
-            rows.append([float(c) for c in cells])
+            values.extend([float(c) for c in cells])
         except ValueError:
             bad = next(c for c in cells if not _is_float(c))
-            raise DiagnosticsError(f"{path}:{j + 1}: {bad.strip()!r} is not a number") from None
-    data = np.array(rows, dtype=float).reshape(-1, len(header))
+            raise DiagnosticsError(f"{path}:{j}: {excerpt(bad.strip())} is not a number") from None
+    data = np.frombuffer(values, dtype=float).reshape(-1, len(header)).copy()
     return header, data
 
 
@@ -313,7 +321,7 @@ def load_current(path: str | Path, *, drift: str = "offset") -> CurrentData:
     if _header_is(header, ROGOWSKI_HEADER):
         return integrate_rogowski(RogowskiTrace(data[:, 0], data[:, 1], str(path)), drift=drift)
     raise DiagnosticsError(
-        f"{path}: header {','.join(header)!r} is not a current file "
+        f"{path}: header {excerpt(','.join(header))} is not a current file "
         f"(expected {','.join(CURRENT_HEADER)} or raw {','.join(ROGOWSKI_HEADER)})"
     )
 
@@ -329,7 +337,7 @@ def load_arrivals(path: str | Path) -> ArrivalData:
         for j, h in enumerate(header[1:], start=2):
             if not _is_float(h) or not math.isfinite(float(h)):
                 raise DiagnosticsError(
-                    f"{path}: column {j} header {h!r} is not a probe position in m "
+                    f"{path}: column {j} header {excerpt(h)} is not a probe position in m "
                     f"(expected {','.join(ARRIVAL_HEADER)} or raw B-dot traces time_s,<position in m>,...)"
                 )
             positions.append(float(h))
@@ -337,7 +345,7 @@ def load_arrivals(path: str | Path) -> ArrivalData:
             raise DiagnosticsError(f"{path}: no data rows")
         return pick_arrivals(BdotTraces(data[:, 0], np.asarray(positions), data[:, 1:], str(path)))
     raise DiagnosticsError(
-        f"{path}: header {','.join(header)!r} is not an arrival file "
+        f"{path}: header {excerpt(','.join(header))} is not an arrival file "
         f"(expected {','.join(ARRIVAL_HEADER)} or raw B-dot traces time_s,<position in m>,...)"
     )
 

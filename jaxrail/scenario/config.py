@@ -19,6 +19,7 @@ from typing import Any
 import diffrax
 import numpy as np
 
+from jaxrail._files import read_text_checked
 from jaxrail.errors import ConfigError, excerpt
 from jaxrail.physics import params as P
 from jaxrail.scenario.examples import EXAMPLES
@@ -340,19 +341,18 @@ def parse_override(text: str) -> dict:
     return {section: {key: value}}
 
 
+MAX_TOML_BYTES = 1 << 20  # a scenario file is a few kB; 1 MiB is refused (`read_text_checked`)
+
+
 def read_toml(path: str | Path) -> dict:
-    path = Path(path)
+    """The tables of a scenario TOML file (`-`: standard input), read with
+    `jaxrail._files.read_text_checked` (regular files of at most
+    MAX_TOML_BYTES, UTF-8, a byte-order mark dropped)."""
+    text = read_text_checked(path, "scenario file", MAX_TOML_BYTES, ConfigError)
     try:
-        with path.open("rb") as f:
-            return tomllib.load(f)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise ConfigError(f"{path}: is a directory, expected a TOML file") from None
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: not valid TOML ({e})") from None
-    except UnicodeDecodeError:
-        raise ConfigError(f"{path}: not a text file") from None
+        raise ConfigError(f"{path}: not valid TOML ({excerpt(str(e), 200)[1:-1]})") from None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -413,7 +413,7 @@ def load_scenario(example: int | None = None, config: str | Path | None = None, 
             raise ConfigError(f"unknown example {example!r}: choose 1..{len(EXAMPLES)}")
         cfg, name = merge(cfg, EXAMPLES[example], f"example {example:02d}"), f"No.{example:02d}"
     if config is not None:
-        cfg, name = merge(cfg, read_toml(config), str(config)), Path(config).stem
+        cfg, name = merge(cfg, read_toml(config), str(config)), "stdin" if str(config) == "-" else Path(config).stem
     for o in overrides:
         cfg = merge(cfg, parse_override(o) if isinstance(o, str) else o, "--set")
     _check_consistency(cfg)

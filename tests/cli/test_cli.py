@@ -143,3 +143,23 @@ def test_basin_counts_failed_starts_and_exits_1(tmp_path, monkeypatch, capsys):
     assert "1 of 4 launches did not reach the muzzle" in cap.err
     assert png.stat().st_size > 1000
     assert main([*args, "--max-failed", "0.25"]) == 0
+
+
+def test_fifo_and_device_inputs_are_refused_without_hanging(tmp_path):
+    """Issue 14, item 8: a FIFO with no writer as --config or fit --current,
+    /dev/zero as --config: one line, exit 2, at once (the timeout catches a
+    hang)."""
+    import os
+
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    good = tmp_path / "a.csv"
+    good.write_text("position_m,arrival_time_s\n1,1e-3\n2,2e-3\n")
+    runs = [
+        (["simulate", "--config", str(fifo)], "is a FIFO"),
+        (["simulate", "--config", "/dev/zero"], "is a character device"),
+        (["fit", "--example", "4", "--current", str(fifo), "--bdot", str(good)], "is a FIFO"),
+    ]
+    for args, words in runs:
+        r = subprocess.run([sys.executable, "-m", "jaxrail", *args], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and words in r.stderr and r.stderr.count("\n") == 1, (args, r.stderr[-500:])

@@ -236,3 +236,67 @@ def test_synthetic_noise_is_as_stated(raw_synthetic):
     r = s.current.current - s.clean_current
     assert abs(np.std(r) / 2e3 - 1) < 5 / np.sqrt(r.size)
     assert abs(np.mean(r)) < 5 * 2e3 / np.sqrt(r.size)
+
+
+# ------------------------------------------------- files that are not files (issue 14, items 8, 13, 14)
+
+
+def _fifo(tmp_path):
+    import os
+
+    path = tmp_path / "fifo"
+    os.mkfifo(path)
+    return path
+
+
+def test_special_files_are_refused_at_once(tmp_path):
+    """A FIFO with no writer, a device and a directory are refused before a
+    byte is read (no hang, no read until memory runs out)."""
+    for path, kind in ((_fifo(tmp_path), "is a FIFO"), ("/dev/zero", "is a character device"), (tmp_path, "is a dir")):
+        with pytest.raises(DiagnosticsError, match=kind) as e:
+            load_current(path)
+        assert str(e.value).startswith(str(path)) and "not a regular file" in str(e.value)
+
+
+def test_a_large_garbage_file_gets_a_short_message(tmp_path):
+    """50 MB of garbage: one short line quoting an excerpt; NULs are named;
+    beyond MAX_CSV_BYTES the file is refused by its size."""
+    from jaxrail.fitting.diagnostics import MAX_CSV_BYTES
+
+    rng = np.random.default_rng(0)
+    junk = rng.integers(33, 127, 50_000_000, dtype=np.uint8)
+    junk[::997] = ord(",")
+    path = tmp_path / "junk.csv"
+    path.write_bytes(b"time_s,current_A\n" + junk.tobytes())
+    with pytest.raises(DiagnosticsError) as e:
+        load_current(path)
+    assert len(str(e.value)) < 300 and "\n" not in str(e.value)
+    one_line = tmp_path / "line.csv"
+    one_line.write_bytes(junk.tobytes())  # a 50 MB header
+    with pytest.raises(DiagnosticsError, match="is not a current file|more than 1024 columns") as e:
+        load_current(one_line)
+    assert len(str(e.value)) < 400
+    nul = tmp_path / "nul.csv"
+    nul.write_bytes(b"\0" * 1_000_000)
+    with pytest.raises(DiagnosticsError, match="NUL byte at offset 0"):
+        load_current(nul)
+    big = tmp_path / "big.csv"
+    with open(big, "wb") as f:
+        f.truncate(MAX_CSV_BYTES + 1)  # sparse: claims its size without the disk
+    with pytest.raises(DiagnosticsError, match="MiB, more than the 128 MiB"):
+        load_current(big)
+
+
+def test_utf8_byte_order_mark_is_accepted_utf16_is_named(tmp_path):
+    text = "time_s,current_A\n" + GOOD_ROWS
+    bom = tmp_path / "bom.csv"
+    bom.write_bytes(b"\xef\xbb\xbf" + text.encode())
+    data = load_current(bom)
+    assert data.t.size == 20
+    utf16 = tmp_path / "utf16.csv"
+    utf16.write_bytes(text.encode("utf-16"))
+    with pytest.raises(DiagnosticsError, match="is UTF-16 text .*save it as UTF-8"):
+        load_current(utf16)
+    crlf = tmp_path / "crlf.csv"
+    crlf.write_bytes(text.replace("\n", "\r\n").encode())
+    assert load_current(crlf).t.size == 20

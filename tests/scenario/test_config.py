@@ -153,3 +153,43 @@ def test_every_number_has_bounds_that_hold_its_default():
             assert f"| `{section}.{key}` | {lo:g} | {hi:g} |" in doc, (section, key)
     for no in range(1, 12):
         jaxrail.example(no)  # each loads through the same checks
+
+
+def test_scenario_file_reading_is_bounded(tmp_path):
+    """Issue 14, items 8 and 14: special files are refused at once, a file
+    over 1 MiB by its size, a UTF-8 byte-order mark is accepted and UTF-16
+    named."""
+    import os
+
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo)
+    for path, kind in ((fifo, "is a FIFO"), ("/dev/zero", "is a character device"), (tmp_path, "is a directory")):
+        with pytest.raises(ConfigError, match=kind):
+            load_scenario(config=path)
+    big = _write(tmp_path, "# " + "x" * (1 << 20) + "\n", "big.toml")
+    with pytest.raises(ConfigError, match="more than the 1 MiB a scenario file may be"):
+        load_scenario(config=big)
+    bom = tmp_path / "bom.toml"
+    bom.write_bytes(b"\xef\xbb\xbf[armature]\nm = 0.07\n")
+    assert load_scenario(config=bom).config["armature"]["m"] == 0.07
+    utf16 = tmp_path / "utf16.toml"
+    utf16.write_bytes("[armature]\nm = 0.07\n".encode("utf-16"))
+    with pytest.raises(ConfigError, match="is UTF-16 text"):
+        load_scenario(config=utf16)
+    latin = _write(tmp_path, "", "latin.toml")
+    latin.write_bytes(b"# caf\xe9\n")
+    with pytest.raises(ConfigError, match="not UTF-8 text .byte 0xE9 at offset 5."):
+        load_scenario(config=latin)
+
+
+def test_config_from_stdin(monkeypatch):
+    import io
+    import sys
+
+    from jaxrail import _files
+
+    monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(b"[armature]\nm = 0.08\n")))
+    monkeypatch.setattr(_files, "_stdin_text", {})
+    s = load_scenario(config="-")
+    assert s.name == "stdin" and s.config["armature"]["m"] == 0.08
+    assert load_scenario(config="-").config == s.config  # read once, the same text again
