@@ -1,8 +1,9 @@
 """The exceptions of jaxrail, below every layer that raises them.
 
-Each is a `ValueError` whose message is one line naming the file, key or
-value that is wrong; the command line prints it and exits with code 2
-(`jaxrail.cli.EXIT_BAD_INPUT`).
+The input errors are `ValueError`s whose message is one line naming the
+file, key or value that is wrong; the command line prints it and exits with
+code 2 (`jaxrail.cli.EXIT_BAD_INPUT`). `OutputError` (a result not written,
+exit 3) and `Interrupted` (Ctrl-C, exit 130) carry one line too.
 """
 
 from __future__ import annotations
@@ -26,6 +27,18 @@ class FitError(InputError):
 
 class ResumeError(InputError):
     """A checkpoint that cannot be resumed (or would be overwritten)."""
+
+
+class OutputError(Exception):
+    """A result that could not be written (a full disk, a closed stdout, an
+    unwritable folder found only when writing): the message names the user's
+    path and what was kept; the command line exits with code 3
+    (`jaxrail.cli.EXIT_OUTPUT`), never the bad-input code."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C, with one line saying what was saved and how to go on (the
+    command line prints it and exits with code 130)."""
 
 
 EXCERPT_CHARS = 60  # the most of a bad value a message quotes

@@ -17,6 +17,7 @@ EXIT_FAILED = 1  # it ran, but did not do what it says (a launch short of the mu
 EXIT_BAD_INPUT = 2  # bad input: one line on stderr naming the file, key or value, nothing computed
 EXIT_OUTPUT = 3  # the result could not be written (a full disk, a closed stdout)
 EXIT_INTERRUPTED = 130  # stopped by Ctrl-C (SIGINT), what was saved said on stderr
+EXIT_INTERNAL = 70  # a bug (BSD's EX_SOFTWARE): one line, JAXRAIL_TRACEBACK=1 shows the traceback
 
 
 def example_number(text: str) -> int:
@@ -102,6 +103,34 @@ def check_failed(command: str, counts: dict, max_failed: float, where: str = "")
         file=sys.stderr,
     )
     return True
+
+
+def add_force(p: argparse.ArgumentParser) -> None:
+    """--force: replace existing output files (refused by default)."""
+    p.add_argument(
+        "--force", action="store_true", help="replace output files that exist (by default an existing file is refused)"
+    )
+
+
+def output_file(path, option: str, args) -> str | None:
+    """`path` checked as a result's destination before any computing
+    (`jaxrail.io.files.check_output`: not a directory or device, its folder
+    writable, an existing file only with --force); None passes through."""
+    if path is None:
+        return None
+    from jaxrail.io.files import check_output
+
+    return str(check_output(path, option, force=getattr(args, "force", False)))
+
+
+def figure_file(path, option: str, args) -> str | None:
+    """As `output_file` for a figure: its format (the suffix) checked too, and
+    the name actually written returned (".png" added to a name without one)."""
+    if path is None:
+        return None
+    from jaxrail.io.figures import figure_path
+
+    return str(figure_path(path, option, force=getattr(args, "force", False)))
 
 
 def add_scenario_args(p: argparse.ArgumentParser, tolerances: bool = True) -> None:

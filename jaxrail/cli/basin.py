@@ -6,7 +6,14 @@ import argparse
 import sys
 import time
 
-from jaxrail.cli._common import add_max_failed, add_scenario_args, scenario_from_args
+from jaxrail.cli._common import (
+    add_force,
+    add_max_failed,
+    add_scenario_args,
+    figure_file,
+    output_file,
+    scenario_from_args,
+)
 from jaxrail.errors import excerpt
 
 HELP = """Run a grid of starts (x0, theta0) to the muzzle and map the leaning side
@@ -57,6 +64,7 @@ def register(sub) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--json", action="store_true", help="print a summary as one JSON object on stdout")
     add_max_failed(p)
+    add_force(p)
     p.set_defaults(run=run, many_launches=True)
 
 
@@ -64,6 +72,8 @@ def run(args) -> int:
     import numpy as np
 
     scenario = scenario_from_args(args)
+    args.out = output_file(args.out, "--out", args)
+    args.plot = figure_file(args.plot, "--plot", args)
     from jaxrail.cli._common import EXIT_FAILED, check_failed, print_json, print_table
     from jaxrail.errors import ConfigError, InputError
     from jaxrail.studies.basin import basin_map, plot_basin

@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from pathlib import Path
+
+from jaxrail.cli._common import add_force
 
 HELP = """Run the paper's numerical examples No.01-11 (docs/model.md M10) and print
 their summaries. Examples of one static structure (wear on/off, which rails
@@ -13,7 +14,10 @@ carry a hump) run as one compiled, vmapped batch.
 
 --out DIR writes fig09.png (No.01-03), fig10.png (No.04-07), fig12.png (No.04
 against No.08), fig13.png (No.09-11), table4.csv and table4.md (muzzle
-velocity against the taper Delta_d, No.04 as Delta_d = 0) and summaries.json.
+velocity against the taper Delta_d, No.04 as Delta_d = 0) and summaries.json;
+files there already are replaced only with --force (checked before the
+examples run). An example that does not reach the muzzle shows "-" for what
+it did not reach and the command exits 1.
 
 --json prints one JSON object keyed "01".."11"; each value is the summary
 object of `jaxrail simulate --json` (SI units)."""
@@ -35,16 +39,21 @@ def register(sub) -> None:
         metavar="SECTION.KEY=VALUE",
         help="override one value in every example, e.g. --set contact.k_r=2e6 (repeatable)",
     )
+    add_force(p)
     p.set_defaults(run=run)
+
+
+OUT_FILES = ("fig09.png", "fig10.png", "fig12.png", "fig13.png", "table4.csv", "table4.md", "summaries.json")
 
 
 def run(args) -> int:
     from jaxrail.cli._common import print_json
-    from jaxrail.errors import InputError
     from jaxrail.studies import paper
 
-    if args.out and Path(args.out).exists() and not Path(args.out).is_dir():
-        raise InputError(f"--out {args.out}: exists and is not a directory")
+    if args.out:
+        from jaxrail.io.files import check_output_dir
+
+        check_output_dir(args.out, "--out", OUT_FILES, force=args.force)  # before anything is computed
     runs = paper.run_examples(overrides=args.set, progress=True)  # a bad --set fails before compiling
     if args.out:
         paths = paper.write_outputs(runs, args.out)

@@ -7,7 +7,14 @@ import argparse
 import math
 import sys
 
-from jaxrail.cli._common import add_scenario_args, nonneg_int, positive_float, scenario_from_args
+from jaxrail.cli._common import (
+    add_force,
+    add_scenario_args,
+    figure_file,
+    nonneg_int,
+    positive_float,
+    scenario_from_args,
+)
 
 HELP = """Fit model parameters to diagnostics by Levenberg-Marquardt through the
 simulation (see docs/fitting.md).
@@ -135,6 +142,7 @@ def register(sub) -> None:
     p.add_argument("--refits", type=nonneg_int, default=0, metavar="N", help="check the errors by N resampled refits")
     p.add_argument("--plot", metavar="FIT.png", help="draw data, fit and residuals")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout")
+    add_force(p)
     p.set_defaults(run=run)
 
 
@@ -144,6 +152,7 @@ def run(args) -> int:
     from jaxrail.physics.constants import DEG
 
     scenario = scenario_from_args(args)
+    args.plot = figure_file(args.plot, "--plot", args)  # format and destination, before the fit
     current = load_current(args.current, drift=args.drift)
     arrivals = load_arrivals(args.bdot)
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from jaxrail.cli._common import add_scenario_args, scenario_from_args
+from jaxrail.cli._common import add_force, add_scenario_args, figure_file, output_file, scenario_from_args
 
 HELP = """Run one launch from the breech to the muzzle and print its summary.
 
@@ -21,6 +21,11 @@ ran. It says so on stderr and exits 1; --out and --plot still record the
 trajectory it ran (NaN and the result code in the file's summary attributes,
 the result in the figure's title).
 
+--out and --plot are checked before the launch runs: a directory, a device,
+an unwritable folder or an unknown figure format (the suffix: png, pdf,
+svg, ...; none: PNG, ".png" added) is refused, and an existing file is
+replaced only with --force.
+
 Exit codes: 0 the launch reached the muzzle, 1 it did not, 2 bad input
 (nothing run), 3 a result could not be written, 130 interrupted."""
 
@@ -31,6 +36,7 @@ def register(sub) -> None:
     p.add_argument("--out", metavar="RUN.nc", help="write the trajectory (netCDF, units and config as attributes)")
     p.add_argument("--plot", metavar="RUN.png", help="draw current, position and speed, x and theta against time")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object on stdout")
+    add_force(p)
     p.set_defaults(run=run)
 
 
@@ -40,8 +46,31 @@ def _raw():
     return argparse.RawDescriptionHelpFormatter
 
 
+def simulate_memory(scenario) -> int:
+    """The memory `simulate` needs for this scenario [bytes], InputError if
+    more than is available: its dense solution keeps every step (the
+    solver's stages and state, for solver.max_steps steps) and its output
+    n_save states (with the evaluation's copies)."""
+    from jaxrail.io.resources import require_memory
+
+    solver = scenario.config["solver"]
+    m = 2 * len(scenario.config["circuit"]["t_trigger"]) + 9  # state components (M1)
+    stages = {"tsit5": 7, "dopri5": 7, "dopri8": 14}[solver["method"]]
+    per_step, per_save = 8 * m * (stages + 3), 8 * m * 16
+    dense, saved = int(solver["max_steps"]) * per_step, int(solver["n_save"]) * per_save
+    if saved >= dense:
+        what, advice = f"solver.n_save = {solver['n_save']}: the trajectory's output times", "lower solver.n_save"
+    else:
+        what, advice = f"solver.max_steps = {solver['max_steps']}: the dense solution of every step", "lower it"
+    require_memory(dense + saved, what, f"{advice} (defaults: n_save 2001, max_steps 16384)")
+    return dense + saved
+
+
 def run(args) -> int:
     scenario = scenario_from_args(args)
+    args.out = output_file(args.out, "--out", args)
+    args.plot = figure_file(args.plot, "--plot", args)
+    simulate_memory(scenario)
     from jaxrail.cli._common import EXIT_FAILED, print_json, print_table
     from jaxrail.solve.launch import simulate
     from jaxrail.solve.results import ResultCode

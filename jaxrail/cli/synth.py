@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from jaxrail.cli._common import add_scenario_args, positive_float, positive_int, scenario_from_args
+from jaxrail.cli._common import add_force, add_scenario_args, positive_float, positive_int, scenario_from_args
 
 HELP = """Write synthetic diagnostics of one launch, for fits against known truth.
 
@@ -46,7 +46,27 @@ def register(sub) -> None:
     p.add_argument("--dt", type=positive_float, default=1e-6, metavar="S", help="current sampling interval [s] (1e-6)")
     p.add_argument("--raw", action="store_true", help="also write the raw Rogowski and B-dot traces")
     p.add_argument("--json", action="store_true", help='print {"files": {...}, "truth": {...}} as one JSON object')
+    add_force(p)
     p.set_defaults(run=run)
+
+
+SAMPLE_BYTES = 8 * 24  # per current sample: the time, the clean and noisy current, their CSV text and copies
+
+
+def check_sizes(args, scenario) -> None:
+    """The output folder and the memory of the current record (t_max / --dt
+    samples at most), before anything is computed."""
+    from jaxrail.io.files import check_output_dir
+    from jaxrail.io.resources import require_memory
+
+    names = ["current.csv", "bdot.csv", "truth.json"] + (["rogowski_raw.csv", "bdot_raw.csv"] if args.raw else [])
+    check_output_dir(args.out, "--out", names, force=args.force)
+    samples = float(scenario.config["solver"]["t_max"]) / args.dt
+    require_memory(
+        samples * SAMPLE_BYTES * (2 if args.raw else 1),
+        f"--dt {args.dt:g}: up to {samples:.3g} current samples (solver.t_max / --dt)",
+        "raise --dt (default 1e-6 s)",
+    )
 
 
 def run(args) -> int:
@@ -55,6 +75,7 @@ def run(args) -> int:
     from jaxrail.fitting.synth import synthesize, write
 
     scenario = scenario_from_args(args)
+    check_sizes(args, scenario)
     try:
         synthetic = synthesize(
             scenario,

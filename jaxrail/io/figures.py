@@ -11,27 +11,69 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxrail.io.files import atomic_path  # noqa: E402
+from jaxrail.errors import OutputError, excerpt  # noqa: E402
+from jaxrail.io.files import atomic_path, output_failed  # noqa: E402
 from jaxrail.solve.results import Solution  # noqa: E402
+
+
+def figure_formats() -> list[str]:
+    """The file formats matplotlib's Agg canvas writes (png, pdf, svg, ...)."""
+    import shutil
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    formats = set(FigureCanvasAgg.get_supported_filetypes())
+    if shutil.which(matplotlib.rcParams["pgf.texsystem"]) is None:
+        formats.discard("pgf")  # LaTeX output needs a TeX installation
+    return sorted(formats)
+
+
+def figure_path(path: str | Path, option: str = "--plot", *, force: bool = False) -> Path:
+    """The file a figure asked for as `path` is written to, checked before
+    any computing: its suffix names the format (one of `figure_formats`;
+    none: PNG, and ".png" is added, so the path reported is the file
+    written), and the destination is checked by `files.check_output`."""
+    from jaxrail.errors import InputError
+    from jaxrail.io.files import check_output
+
+    text = str(path)
+    if not text.strip():
+        raise InputError(f"{option}: empty file name")
+    path = Path(text)
+    fmt = path.suffix.lstrip(".").lower()
+    if not fmt:
+        path = path.with_name(path.name + ".png")
+    elif fmt not in figure_formats():
+        raise InputError(
+            f"{option} {text}: matplotlib cannot write the format {fmt!r} (the file's suffix); "
+            f"use one of {', '.join(figure_formats())}"
+        )
+    return check_output(path, option, force=force)
 
 
 def save_figure(fig, path: str | Path, dpi: int = 110, colors: int | None = None) -> Path:
     """Write a figure to `path` atomically (its folder made if need be) and
-    close it. The format is the path's suffix (matplotlib's); `colors` makes
-    a PNG a palette image of that many colours (small files for the docs)."""
+    close it. The format is the path's suffix (matplotlib's; none: PNG);
+    `colors` makes a PNG a palette image of that many colours (small files
+    for the docs)."""
     path = Path(path)
     try:
         with atomic_path(path) as tmp:
-            if colors is None:
-                fig.savefig(tmp, dpi=dpi, format=path.suffix.lstrip(".") or None)
-            else:
-                from PIL import Image
+            try:
+                if colors is None:
+                    fig.savefig(tmp, dpi=dpi, format=path.suffix.lstrip(".").lower() or "png")
+                else:
+                    from PIL import Image
 
-                buf = io.BytesIO()
-                fig.savefig(buf, dpi=dpi, format="png")
-                buf.seek(0)
-                with Image.open(buf) as im:
-                    im.convert("RGB").quantize(colors=colors).save(tmp, format="PNG", optimize=True)
+                    buf = io.BytesIO()
+                    fig.savefig(buf, dpi=dpi, format="png")
+                    buf.seek(0)
+                    with Image.open(buf) as im:
+                        im.convert("RGB").quantize(colors=colors).save(tmp, format="PNG", optimize=True)
+            except (OSError, OutputError):
+                raise
+            except Exception as e:  # noqa: BLE001 - a writer that fails otherwise (a missing codec, TeX)
+                raise output_failed(path, f"{type(e).__name__}: {excerpt(str(e), 120)[1:-1]}") from None
     finally:
         plt.close(fig)
     return path

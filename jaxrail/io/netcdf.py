@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-from jaxrail.io.files import atomic_path
+from jaxrail.errors import excerpt
+from jaxrail.io.files import atomic_path, output_failed
 from jaxrail.solve.results import Solution
 
 _VARIABLES = {
@@ -52,7 +53,12 @@ def trajectory_dataset(solution: Solution, config: dict, name: str = "") -> xr.D
 
 
 def write_netcdf_atomic(ds: xr.Dataset, path: str | Path) -> Path:
-    """Write `ds` to netCDF at `path` atomically (`jaxrail.io.files`)."""
+    """Write `ds` to netCDF at `path` atomically (`jaxrail.io.files`); a
+    write that fails (a full disk: the netCDF library's "HDF error") raises
+    OutputError naming `path`, and `path` is left as it was."""
     with atomic_path(path) as tmp:
-        ds.to_netcdf(tmp, engine="netcdf4")
+        try:
+            ds.to_netcdf(tmp, engine="netcdf4")
+        except RuntimeError as e:  # netCDF4 reports a failed write (ENOSPC, EFBIG) as "NetCDF: HDF error"
+            raise output_failed(Path(path), excerpt(str(e), 120)[1:-1]) from None
     return Path(path)

@@ -163,3 +163,61 @@ def test_fifo_and_device_inputs_are_refused_without_hanging(tmp_path):
     for args, words in runs:
         r = subprocess.run([sys.executable, "-m", "jaxrail", *args], capture_output=True, text=True, timeout=120)
         assert r.returncode == 2 and words in r.stderr and r.stderr.count("\n") == 1, (args, r.stderr[-500:])
+
+
+def test_output_paths_are_checked_before_the_launch(tmp_path, capsys):
+    """Items 9 and 11: a directory, /proc, an unknown figure format and an
+    existing file (without --force) are refused at once, naming the user's
+    path; a figure without a suffix is a PNG whose real name is reported."""
+    existing = tmp_path / "old.nc"
+    existing.write_text("keep me")
+    cases = [
+        (["--out", str(tmp_path)], f"--out {tmp_path}: is a directory"),
+        (["--out", "/proc/x.nc"], "--out /proc/x.nc: cannot write in /proc"),
+        (["--out", "/dev/null"], "--out /dev/null: exists and is not a regular file"),
+        (["--plot", str(tmp_path / "a.xyz")], "matplotlib cannot write the format 'xyz'"),
+        (["--out", str(existing)], f"--out {existing}: exists; pass --force to replace it"),
+    ]
+    for args, words in cases:
+        assert main(["simulate", "--example", "4", *SHORT, *args]) == 2
+        err = capsys.readouterr().err.strip()
+        assert words in err and err.count("\n") == 0 and ".tmp" not in err, err
+    assert existing.read_text() == "keep me"
+    noext = tmp_path / "noext"
+    assert main(["simulate", "--example", "4", *SHORT, "--plot", str(noext)]) == 0
+    err = capsys.readouterr().err
+    assert f"figure written to {noext}.png" in err
+    assert (tmp_path / "noext.png").read_bytes()[:4] == b"\x89PNG" and not noext.exists()
+    assert main(["simulate", "--example", "4", *SHORT, "--plot", str(noext)]) == 2  # it exists now
+    assert main(["simulate", "--example", "4", *SHORT, "--plot", str(noext), "--force"]) == 0
+
+
+def test_sizes_beyond_memory_are_refused_before_allocating(tmp_path, capsys):
+    """Item 7: simulate's n_save and max_steps, synth's --dt."""
+    for args, words in [
+        (["simulate", "--set", "solver.n_save=1000000000"], "solver.n_save = 1000000000"),
+        (["simulate", "--set", "solver.max_steps=2000000000"], "solver.max_steps = 2000000000"),
+        (["synth", "--example", "4", "--out", str(tmp_path / "s"), "--dt", "1e-12"], "raise --dt"),
+    ]:
+        assert main(args) == 2
+        err = capsys.readouterr().err.strip()
+        assert words in err and "of memory, more than the" in err and err.count("\n") == 0, err
+    assert not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize("redirect, words", [(">&-", "standard output is closed"), ("> /dev/full", "No space")])
+def test_stdout_that_cannot_take_the_result(redirect, words):
+    """Item 15: a closed stdout or /dev/full: an error naming stdout, exit
+    3 (never the bad-input code, never an empty name)."""
+    cmd = f"{sys.executable} -m jaxrail config show --json {redirect}"
+    r = subprocess.run(["bash", "-c", cmd], stderr=subprocess.PIPE, text=True)
+    assert r.returncode == 3 and words in r.stderr and r.stderr.count("\n") == 1, r.stderr
+    assert ": :" not in r.stderr
+
+
+def test_a_broken_pipe_ends_quietly():
+    cmd = [sys.executable, "-m", "jaxrail", "config", "show", "--json"]
+    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE) as p:
+        p.stdout.close()  # the reader is gone before the result is written
+        err = p.stderr.read()
+    assert p.returncode == 3 and err == b""
