@@ -6,7 +6,7 @@ import argparse
 import sys
 import time
 
-from jaxrail.cli._common import add_max_failed, add_scenario_args, positive_int, scenario_from_args
+from jaxrail.cli._common import add_force, add_max_failed, add_scenario_args, positive_int, scenario_from_args
 from jaxrail.errors import excerpt
 
 HELP = """Run N launches with random inputs and report gouging statistics (docs/model.md M11).
@@ -21,8 +21,15 @@ bit-identical whatever --chunk, --devices or --resume.
 
 --out writes one netCDF file (dimension `launch`: inputs in_*, outputs, result
 codes; config, seed, distributions and versions as attributes); a killed run
-continues with the same command and --resume. --sweep key=v1,v2,... runs one
-ensemble per value (dimension `point`).
+continues with the same command and --resume (each checkpoint chunk is
+verified: a damaged one is set aside and run again, one of another run
+refused). An existing --out is refused unless --resume (a finished file of
+the same run is returned as it is) or --force (replaced, any checkpoint
+discarded); a second run on the same --out while one runs is refused (the
+lock FILE.nc.lock). --sweep key=v1,v2,... runs one ensemble per value
+(dimension `point`). The run keeps every launch's inputs and outputs in
+memory (about 0.8 kB a launch): a --n or --chunk that would need more than
+the memory available is refused at once, saying how much.
 
 --json prints one object: n, completed, failed, result_counts,
 gouging_probability, gouging_probability_ci [lo, hi], gouging_count,
@@ -100,6 +107,7 @@ def register(sub) -> None:
     p.add_argument("--sweep", metavar="KEY=V1,V2,...", help="one ensemble per value of a key (or distribution)")
     p.add_argument("--out", metavar="FILE.nc", help="results file (netCDF); checkpoints in FILE.nc.partial/")
     p.add_argument("--resume", action="store_true", help="continue a killed run of the same configuration")
+    add_force(p)
     p.add_argument("--json", action="store_true", help="print the statistics as one JSON object on stdout")
     add_max_failed(p)
     p.set_defaults(run=run, many_launches=True)
@@ -163,6 +171,12 @@ def run(args) -> int:
 
     if args.resume and not args.out:
         raise InputError("--resume needs --out (the file whose checkpoint to continue)")
+    if args.resume and args.force:
+        raise InputError("--resume continues a run, --force discards it: give one of them")
+    if args.out is not None:
+        from jaxrail.io.files import check_output
+
+        check_output(args.out, "--out", force=args.force, exist_ok=args.resume)  # before anything is computed
     options = ensemble_options(args)
     client = connect(args.scheduler)
     t0 = time.perf_counter()
@@ -170,13 +184,13 @@ def run(args) -> int:
         if args.sweep:
             key, values = parse_sweep(args.sweep)
             ens = sweep(scenario, key, values, args.n, args.seed, args.vary, out=args.out, resume=args.resume,
-                        devices=args.devices, client=client, **options)  # fmt: skip
+                        overwrite=args.force, devices=args.devices, client=client, **options)  # fmt: skip
             points = summarize_sweep(ens.dataset)
             stats = {k: [p[k] for p in points] for k in points[0]}
             stats.update(sweep_key=key, sweep_values=stats.pop("sweep_value"))
         else:
             ens = run_ensemble(scenario, args.n, args.seed, args.vary, out=args.out, resume=args.resume,
-                               devices=args.devices, client=client, **options)  # fmt: skip
+                               overwrite=args.force, devices=args.devices, client=client, **options)  # fmt: skip
             stats = summarize(ens.dataset)
     except ConfigError:
         raise

@@ -48,15 +48,18 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-from jaxrail.errors import ResumeError
-from jaxrail.io.files import write_text
+from jaxrail.errors import Interrupted, OutputError, ResumeError
+from jaxrail.io.files import check_output, clean_stale_temporaries, exclusive_lock, write_text
+from jaxrail.io.resources import available_memory, require_memory
 from jaxrail.physics.gouging import Thresholds
 from jaxrail.scenario.config import Scenario
+from jaxrail.solve.engine import DEFAULT_LANES
 from jaxrail.studies.checkpoint import (
     _missing_ranges,
-    _read_checkpoint,
     _write_chunk,
     checkpoint_dir,
+    read_checkpoint,
+    remove_stale_temporaries,
 )
 from jaxrail.studies.dataset import ensemble_dataset, load_ensemble
 from jaxrail.studies.sampling import START_KEYS, apply_inputs, validate_inputs
@@ -221,6 +224,7 @@ def run_ensemble(
     thresholds: dict | None = None,
     out: str | Path | None = None,
     resume: bool = False,
+    overwrite: bool = False,
     devices=None,
     client=None,
     progress: bool = True,
@@ -232,47 +236,81 @@ def run_ensemble(
     by default the start is x0 ~ N(0, 0.1 mm), theta0 ~ N(0, 0.1 deg)
     (`default_starts=False` keeps the scenario's start unless varied);
     chunk: launches per checkpoint (each chunk is one engine call per
-    device); lanes: the engine's lane count (None: its default);
-    thresholds: gouging thresholds, e.g. {"p_impact": 2e8} [SI];
-    out: netCDF file (checkpoints in `<out>.partial/`); resume: continue a
-    killed run from its checkpoint; devices: local JAX devices (None: all, an
-    int: the first that many); client: a dask.distributed Client to run the
-    chunks on; progress: tqdm bar on stderr.
-    """
-    from tqdm.auto import tqdm
+    device; at most n); lanes: the engine's lane count (None: its default;
+    at most a call's launches per device); thresholds: gouging thresholds,
+    e.g. {"p_impact": 2e8} [SI];
+    out: netCDF file (checkpoints in `<out>.partial/`, the lock
+    `<out>.lock` held while the run writes them); resume: continue a killed
+    run from its checkpoint (or return its finished file); overwrite:
+    replace an existing `out` and discard a checkpoint (else both are
+    refused); devices: local JAX devices (None: all, an int: the first that
+    many); client: a dask.distributed Client to run the chunks on;
+    progress: tqdm bar on stderr.
 
-    if not (isinstance(n, (int, np.integer)) and n >= 1):
+    Before anything runs: the destination is checked
+    (`jaxrail.io.files.check_output`), the memory the run needs is
+    estimated (`ensemble_memory`, refused beyond what is available), and
+    every launch's inputs are drawn and validated. Raises ResumeError (a
+    checkpoint that is not this run's), OutputError (a result that could
+    not be written; the checkpoint is kept) or Interrupted (Ctrl-C; says
+    what the checkpoint holds).
+    """
+    if isinstance(n, bool) or not (isinstance(n, (int, np.integer)) and n >= 1):
         raise ValueError(f"n must be a positive integer, got {n!r}")
-    if not (isinstance(chunk, (int, np.integer)) and chunk >= 1):
+    if isinstance(chunk, bool) or not (isinstance(chunk, (int, np.integer)) and chunk >= 1):
         raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
-    n = int(n)
+    n, chunk = int(n), min(int(chunk), int(n))  # a chunk beyond n would only pad the call with idle launches
+    if lanes is not None and (isinstance(lanes, bool) or not (isinstance(lanes, (int, np.integer)) and lanes >= 1)):
+        raise ValueError(f"lanes must be a positive integer, got {lanes!r}")
+    n_devices = 1 if client is not None else len(_local_devices(devices))
+    share = -(-chunk // n_devices)  # a call's launches per device
+    lanes = min(int(lanes or DEFAULT_LANES), share)  # more lanes than launches would only be idle
     spec = make_spec(scenario, seed, vary, default_starts=default_starts, lanes=lanes, thresholds=thresholds)
+    if out is not None:
+        check_output(out, "--out", force=overwrite, exist_ok=resume)
+    ensemble_memory(n, chunk, len(spec.distributions) + len(START_KEYS))
     spec_hash = spec.config_hash()
-    inputs = spec.inputs(np.arange(n))
+    inputs = draw_inputs(spec, n)
     validate_inputs(scenario, {d.name: inputs[d.name] for d in spec.distributions})
 
-    t0 = time.perf_counter()
-    done: dict[tuple[int, int], dict] = {}
-    ckpt = checkpoint_dir(out) if out is not None else None
-    if ckpt is not None:
+    if out is None:
+        return _run(spec, spec_hash, n, chunk, inputs, None, {}, devices, client, progress)
+    out = Path(out)
+    ckpt = checkpoint_dir(out)
+    with exclusive_lock(out, "jaxrail ensemble"):
+        clean_stale_temporaries(out)  # of a write a kill interrupted (safe under the lock)
+        remove_stale_temporaries(ckpt)
+        done: dict[tuple[int, int], dict] = {}
         if resume and ckpt.exists():
-            done = _read_checkpoint(ckpt, spec_hash, n)
-        elif resume and Path(out).exists():
-            finished = _resume_finished(Path(out), spec_hash, n)
-            if finished is not None:
-                return Ensemble(finished, 0, time.perf_counter() - t0, Path(out))
+            done = read_checkpoint(ckpt, spec_hash, n)
+        elif resume and out.exists():
+            t0 = time.perf_counter()
+            return Ensemble(_resume_finished(out, spec_hash, n), 0, time.perf_counter() - t0, out)
         elif ckpt.exists():
-            raise ResumeError(f"{ckpt} holds a partial run: pass --resume to continue it, or delete it")
-        ckpt.mkdir(parents=True, exist_ok=True)
-        manifest = {"config_hash": spec_hash, "fingerprint": spec.fingerprint()}
-        write_text(ckpt / "manifest.json", json.dumps(manifest, indent=1))
+            if not overwrite:
+                raise ResumeError(f"{ckpt} holds a partial run: pass --resume to continue it, or --force to discard it")
+            shutil.rmtree(ckpt)
+            _note(f"discarded the checkpoint {ckpt} (--force)")
+        if not ckpt.exists():
+            ckpt.mkdir(parents=True)
+            manifest = {"config_hash": spec_hash, "fingerprint": spec.fingerprint()}
+            write_text(ckpt / "manifest.json", json.dumps(manifest, indent=1))
+        return _run(spec, spec_hash, n, chunk, inputs, out, done, devices, client, progress)
 
+
+def _run(spec, spec_hash, n, chunk, inputs, out, done, devices, client, progress) -> Ensemble:
+    """The launches `done` does not hold, checkpointed into `<out>.partial/`
+    when out is given, then the dataset (written to out)."""
+    from tqdm.auto import tqdm
+
+    t0 = time.perf_counter()
+    ckpt = checkpoint_dir(out) if out is not None else None
     todo = _missing_ranges(done, n, int(chunk))
     computed = sum(b - a for a, b in todo)
     bar = tqdm(
         total=n,
         initial=n - computed,
-        desc=f"ensemble {scenario.name}",
+        desc=f"ensemble {spec.scenario.name}",
         unit="launch",
         file=sys.stderr,
         disable=not progress,
@@ -281,7 +319,10 @@ def run_ensemble(
 
     def keep(start, stop, outputs):
         if ckpt is not None:
-            _write_chunk(ckpt, start, stop, outputs)
+            try:
+                _write_chunk(ckpt, start, stop, outputs, spec_hash)
+            except OutputError as e:
+                raise OutputError(f"{e}; {_kept(done, n, ckpt)}") from None
         done[start, stop] = outputs
 
     try:
@@ -299,6 +340,8 @@ def run_ensemble(
                 keep(start, stop, outputs)
                 bar.update(stop - start)
                 future.release()
+    except KeyboardInterrupt:
+        raise Interrupted(_kept(done, n, ckpt)) from None
     finally:
         bar.close()
 
@@ -308,15 +351,81 @@ def run_ensemble(
     if out is not None:
         from jaxrail.io.netcdf import write_netcdf_atomic
 
-        write_netcdf_atomic(ds, out)
-        shutil.rmtree(ckpt, ignore_errors=True)
+        try:
+            write_netcdf_atomic(ds, out)  # fsyncs the file, renames it, fsyncs the folder ...
+        except OutputError as e:
+            raise OutputError(f"{e}; {_kept(done, n, ckpt)}") from None
+        except KeyboardInterrupt:
+            raise Interrupted(f"while writing {out}: {_kept(done, n, ckpt)}") from None
+        shutil.rmtree(ckpt, ignore_errors=True)  # ... so the checkpoint goes only once the file is durable
     return Ensemble(ds, computed, time.perf_counter() - t0, Path(out) if out is not None else None)
+
+
+def _kept(done: dict, n: int, ckpt: Path | None) -> str:
+    """What a stopped run has kept, and how to go on."""
+    if ckpt is None:
+        return "nothing was saved (without --out an ensemble keeps no checkpoint)"
+    k = sum(b - a for a, b in done)
+    if k == 0:
+        return f"no launch had finished; {ckpt}/ holds the run's manifest: rerun the same command with --resume"
+    return (
+        f"{len(done)} chunk(s), {k} of {n} launches, are kept in {ckpt}/: rerun the same command with --resume "
+        "to continue"
+    )
+
+
+def _note(message: str) -> None:
+    print(f"jaxrail: {message}", file=sys.stderr)
+
+
+# Bytes an ensemble keeps per launch (its outputs, about 30 numbers, as
+# chunks, concatenated and in the dataset; its inputs drawn and in the
+# dataset) and uses per launch of one engine call (the batched parameters
+# and start, the packed rows, the outputs and their copies: about 1 kB,
+# taken 8 times over)
+KEPT_BYTES_PER_OUTPUT = 3 * 8
+KEPT_OUTPUTS = 32
+ENGINE_BYTES_PER_LAUNCH = 8 * 1024
+DRAW_BLOCK = 1 << 20  # launches whose inputs are drawn at once
+
+
+def ensemble_memory(n: int, chunk: int, n_inputs: int) -> int:
+    """The memory an ensemble of n launches in calls of `chunk` needs
+    [bytes]; InputError (one line: how much, which option) if more than is
+    available. The run holds every launch's inputs and outputs until the
+    file is written (about 0.8 kB a launch), so --n is bounded by memory:
+    a larger study is several ensembles (other --seed values)."""
+    per_launch = KEPT_OUTPUTS * KEPT_BYTES_PER_OUTPUT + 2 * 8 * n_inputs
+    kept, call = n * per_launch, chunk * ENGINE_BYTES_PER_LAUNCH
+    if kept >= call:
+        fit = max(1, (available_memory() - call) // per_launch)
+        require_memory(
+            kept + call,
+            f"--n {n}: an ensemble keeps every launch's inputs and outputs until its file is written, and {n} launches",
+            f"lower --n (about {fit:.3g} fit), or run the study as several ensembles of other --seed values",
+        )
+    else:
+        require_memory(kept + call, f"--chunk {chunk}: an engine call of {chunk} launches", "lower --chunk")
+    return kept + call
+
+
+def draw_inputs(spec: EnsembleSpec, n: int) -> dict[str, np.ndarray]:
+    """Every launch's SI inputs (`spec.inputs`), drawn DRAW_BLOCK launches
+    at a time so that the draw's intermediates stay small."""
+    parts = [spec.inputs(np.arange(a, min(a + DRAW_BLOCK, n))) for a in range(0, n, DRAW_BLOCK)]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
 def _resume_finished(path: Path, spec_hash: str, n: int):
     """A finished results file of the same configuration and size, or a ResumeError."""
-    ds = load_ensemble(path)
-    if ds.attrs.get("config_hash") != spec_hash:
+    try:
+        ds = load_ensemble(path)
+    except Exception as e:  # noqa: BLE001 - not netCDF, not readable: not this run's file
+        raise ResumeError(
+            f"{path}: exists but is not an ensemble file ({type(e).__name__}); refusing to resume over it "
+            "(pass --force to replace it)"
+        ) from None
+    if ds.attrs.get("config_hash") != spec_hash or "launch" not in ds.sizes:
         raise ResumeError(f"{path} was made with a different configuration; refusing to resume")
     if ds.sizes["launch"] != n:
         raise ResumeError(f"{path} holds {ds.sizes['launch']} launches, not {n}; its checkpoint is gone")

@@ -86,6 +86,7 @@ def sweep(
     *,
     out: str | Path | None = None,
     resume: bool = False,
+    overwrite: bool = False,
     progress: bool = True,
     **ensemble_options,
 ) -> Ensemble:
@@ -98,15 +99,18 @@ def sweep(
     that key's distribution: a sweep of the spread of the starts).
     out: the combined netCDF file; each point's ensemble is kept in
     `<out>.points/` until the combined file is written, so `resume` continues
-    a killed sweep. Other keywords go to `run_ensemble`.
+    a killed sweep (`<out>.lock` held meanwhile); overwrite: replace an
+    existing `out` and discard a partial sweep. Other keywords go to
+    `run_ensemble`.
     """
-    from jaxrail.errors import ConfigError
+    from jaxrail.errors import ConfigError, Interrupted, OutputError, ResumeError, excerpt
+    from jaxrail.io.files import check_output, clean_stale_temporaries, exclusive_lock
     from jaxrail.io.netcdf import write_netcdf_atomic
-    from jaxrail.studies.ensemble import Ensemble, run_ensemble
-    from jaxrail.studies.sampling import parse_distribution
+    from jaxrail.studies.ensemble import DEFAULT_CHUNK, Ensemble, ensemble_memory
+    from jaxrail.studies.sampling import START_KEYS, parse_distribution
 
     if "." not in key:
-        raise ConfigError(f"--sweep expects section.key, got {key!r}")
+        raise ConfigError(f"--sweep expects section.key, got {excerpt(key)}")
     section, sub = key.split(".", 1)
     values = list(values)
     if not values:
@@ -118,23 +122,49 @@ def sweep(
             points.append((scenario, point_vary))
         else:
             points.append((scenario.with_overrides({section: {sub: value}}, f"--sweep {key}"), list(vary)))
-    points_dir = None if out is None else Path(str(out) + ".points")
+    chunk = min(int(ensemble_options.get("chunk", DEFAULT_CHUNK)), int(n))
+    ensemble_memory(int(n) * len(points), chunk, len(START_KEYS) + 2 + len(vary))  # every point's dataset is kept
     t0 = time.perf_counter()
-    if resume and out is not None and Path(out).exists() and not points_dir.exists():
-        return _finished_sweep(Path(out), points, key, values, n, seed, ensemble_options, t0)
+    if out is None:
+        return _run_points(points, key, values, n, seed, None, resume, progress, ensemble_options, t0)
+    out = Path(out)
+    check_output(out, "--out", force=overwrite, exist_ok=resume)
+    points_dir = Path(str(out) + ".points")
+    with exclusive_lock(out, "jaxrail ensemble --sweep"):
+        clean_stale_temporaries(out)
+        if resume and out.exists() and not points_dir.exists():
+            return _finished_sweep(out, points, key, values, n, seed, ensemble_options, t0)
+        if points_dir.exists() and not resume:
+            if not overwrite:
+                raise ResumeError(
+                    f"{points_dir} holds a partial sweep: pass --resume to continue it, or --force to discard it"
+                )
+            shutil.rmtree(points_dir)
+        try:
+            ens = _run_points(points, key, values, n, seed, points_dir, resume, progress, ensemble_options, t0)
+        except Interrupted as e:
+            raise Interrupted(f"{e} (the points done are kept in {points_dir}/)") from None
+        try:
+            write_netcdf_atomic(ens.dataset, out)
+        except OutputError as e:
+            raise OutputError(f"{e}; every point is kept in {points_dir}/: rerun with --resume to write it") from None
+        shutil.rmtree(points_dir, ignore_errors=True)
+        return Ensemble(ens.dataset, ens.computed, time.perf_counter() - t0, out)
+
+
+def _run_points(points, key, values, n, seed, points_dir, resume, progress, options, t0):
+    from jaxrail.studies.ensemble import Ensemble, run_ensemble
+
     datasets, computed = [], 0
     for i, (point_scenario, point_vary) in enumerate(points):
         point_out = None if points_dir is None else points_dir / f"point{i:04d}.nc"
         ens = run_ensemble(
-            point_scenario, n, seed, point_vary, out=point_out, resume=resume, progress=progress, **ensemble_options
+            point_scenario, n, seed, point_vary, out=point_out, resume=resume, progress=progress, **options
         )
         datasets.append(ens.dataset)
         computed += ens.computed
     combined = combine_points(datasets, key, values)
-    if out is not None:
-        write_netcdf_atomic(combined, out)
-        shutil.rmtree(points_dir, ignore_errors=True)
-    return Ensemble(combined, computed, time.perf_counter() - t0, None if out is None else Path(out))
+    return Ensemble(combined, computed, time.perf_counter() - t0, None)
 
 
 def _finished_sweep(path: Path, points, key, values, n, seed, options, t0):
@@ -144,7 +174,12 @@ def _finished_sweep(path: Path, points, key, values, n, seed, options, t0):
     from jaxrail.studies.ensemble import Ensemble
     from jaxrail.studies.spec import make_spec
 
-    ds = load_ensemble(path)
+    try:
+        ds = load_ensemble(path)
+    except Exception as e:  # noqa: BLE001 - not netCDF: not this sweep's file
+        raise ResumeError(
+            f"{path}: exists but is not a sweep file ({type(e).__name__}); refusing to resume over it"
+        ) from None
     kw = {k: options[k] for k in ("default_starts", "lanes", "thresholds") if k in options}
     expected = [make_spec(sc, seed, vary, **kw).config_hash() for sc, vary in points]
     labels = _labels(values)

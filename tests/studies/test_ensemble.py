@@ -308,3 +308,227 @@ def test_cli_bad_input_is_one_line_exit_2(args, words, capsys):
     code = main(["ensemble", "--example", "4", "--n", "200", "--no-progress", *args])
     err = capsys.readouterr().err
     assert code == 2 and words in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+# ------------------------------------- checkpoints, outputs, interrupts (issue 14)
+
+CLI_ARGS = ["--seed", "5", "--chunk", "8", "--lanes", str(LANES), "--devices", "1", "--no-progress"]
+
+
+def _ensemble_cli(*args):
+    from jaxrail.cli import main
+
+    return main(["ensemble", "--example", "4", "--set", SHORT[0], *args])
+
+
+def _interrupt_after(monkeypatch, chunks: int):
+    """Ctrl-C as the engine starts chunk number `chunks` + 1."""
+    import jaxrail.studies.ensemble as E
+
+    real, calls = E.run_launches, []
+
+    def run_launches(*a, **kw):
+        if len(calls) == chunks:
+            raise KeyboardInterrupt
+        calls.append(1)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(E, "run_launches", run_launches)
+
+
+def _partial(scenario, out, monkeypatch, seed=5, n=N, chunks=1):
+    """A run of `out` stopped by Ctrl-C after `chunks` chunks of 8."""
+    from jaxrail.errors import Interrupted
+
+    _interrupt_after(monkeypatch, chunks)
+    with pytest.raises(Interrupted, match=f"{chunks} chunk"):
+        run_ensemble(scenario, n, seed=seed, chunk=8, lanes=LANES, out=out, devices=1, progress=False)
+    monkeypatch.undo()
+    return checkpoint_dir(out)
+
+
+def test_ctrl_c_says_what_was_saved_then_resume_completes(reference, tmp_path, monkeypatch, capsys):
+    """Item 12: Ctrl-C during an ensemble: one line saying what the
+    checkpoint keeps and how to go on, exit 130; the resume runs the rest
+    and writes the uninterrupted file."""
+    _, ref_out = reference
+    out = tmp_path / "int.nc"
+    _interrupt_after(monkeypatch, 1)
+    assert _ensemble_cli("--n", str(N), *CLI_ARGS, "--out", str(out)) == 130
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "Traceback" not in err
+    assert f"interrupted: 1 chunk(s), 8 of {N} launches, are kept in {checkpoint_dir(out)}/" in err
+    assert "--resume" in err and not out.exists()
+    monkeypatch.undo()
+    assert _ensemble_cli("--n", str(N), *CLI_ARGS, "--out", str(out), "--resume", "--json") == 0
+    assert json.loads(capsys.readouterr().out)["computed"] == N - 8
+    assert out.read_bytes() == ref_out.read_bytes()
+
+
+def test_resume_refuses_a_chunk_of_another_run(scenario, tmp_path, monkeypatch, capsys):
+    """Item 3: a chunk of a seed-8 run copied into a seed-7 run's checkpoint
+    is refused, naming the chunk; nothing is computed."""
+    ckpt7 = _partial(scenario, tmp_path / "s7.nc", monkeypatch, seed=7)
+    ckpt8 = _partial(scenario, tmp_path / "s8.nc", monkeypatch, seed=8, n=24, chunks=2)
+    name = "chunk-0000000008-0000000016.npz"
+    (ckpt7 / name).write_bytes((ckpt8 / name).read_bytes())
+    capsys.readouterr()
+    assert _ensemble_cli("--n", str(N), *CLI_ARGS, "--seed", "7", "--out", str(tmp_path / "s7.nc"), "--resume") == 2
+    err = capsys.readouterr().err.strip()
+    assert f"{ckpt7 / name}: this chunk belongs to another run" in err and err.count("\n") == 0
+    # a chunk renamed to another range is refused too
+    (ckpt7 / name).unlink()
+    (ckpt7 / "chunk-0000000000-0000000008.npz").rename(ckpt7 / name)
+    with pytest.raises(ResumeError, match="holds launches 0-7, not those its name says"):
+        run_ensemble(scenario, N, seed=7, chunk=8, lanes=LANES, out=tmp_path / "s7.nc", resume=True, progress=False)
+
+
+@pytest.mark.parametrize("damage", ["truncated", "flipped byte", "zero-filled"])
+def test_a_damaged_chunk_is_set_aside_and_run_again(reference, scenario, tmp_path, monkeypatch, capsys, damage):
+    """Item 5: a damaged chunk (never unpickled) is named on stderr, set
+    aside as .damaged and recomputed; the file is the uninterrupted one."""
+    _, ref_out = reference
+    out = tmp_path / "d.nc"
+    ckpt = _partial(scenario, out, monkeypatch)
+    chunk = ckpt / "chunk-0000000000-0000000008.npz"
+    data = bytearray(chunk.read_bytes())
+    if damage == "truncated":
+        data = data[: len(data) // 2]
+    elif damage == "flipped byte":
+        data[len(data) // 3] ^= 0x40
+    else:
+        data = bytearray(len(data))
+    chunk.write_bytes(bytes(data))
+    capsys.readouterr()
+    ens = run_ensemble(scenario, N, seed=5, chunk=8, lanes=LANES, out=out, resume=True, devices=1, progress=False)
+    err = capsys.readouterr().err
+    assert f"{chunk} is damaged" in err and "set aside as chunk-0000000000-0000000008.npz.damaged" in err
+    assert ens.computed == N and out.read_bytes() == ref_out.read_bytes()
+
+
+def test_stale_temporaries_are_cleaned_and_the_file_is_durable_before_the_checkpoint_goes(
+    reference, scenario, tmp_path, monkeypatch
+):
+    """Item 16: the temporaries a kill left (beside the file, in the
+    checkpoint) are removed on resume; the results file is fsynced, renamed
+    and its folder fsynced before the checkpoint is deleted."""
+    import os
+    import shutil
+
+    _, ref_out = reference
+    out = tmp_path / "t.nc"
+    ckpt = _partial(scenario, out, monkeypatch)
+    stale = [tmp_path / ".t.nc.k1ll3d00.tmp", ckpt / ".chunk-0000000008-0000000016.npz.abcdefgh.tmp"]
+    for p in stale:
+        p.write_bytes(b"half written")
+    events = []
+    real_fsync, real_replace, real_rmtree = os.fsync, os.replace, shutil.rmtree
+
+    def fsync(fd):
+        events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}")))
+        return real_fsync(fd)
+
+    def replace(a, b):
+        events.append(("replace", str(b)))
+        return real_replace(a, b)
+
+    def rmtree(path, *a, **kw):
+        events.append(("rmtree", str(path)))
+        return real_rmtree(path, *a, **kw)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    monkeypatch.setattr(shutil, "rmtree", rmtree)
+    run_ensemble(scenario, N, seed=5, chunk=8, lanes=LANES, out=out, resume=True, devices=1, progress=False)
+    monkeypatch.undo()
+    assert not any(p.exists() for p in stale) and out.read_bytes() == ref_out.read_bytes()
+    final = events.index(("replace", str(out)))
+    assert events[final - 1][0] == "fsync" and events[final - 1][1].endswith(".tmp")  # the file, before the rename
+    assert events[final + 1] == ("fsync", str(tmp_path))  # the folder, after it
+    assert events[final + 2 :] == [("rmtree", str(ckpt))]  # and only then the checkpoint
+
+
+def test_a_second_run_on_the_same_out_is_refused_by_the_lock(scenario, tmp_path, monkeypatch):
+    """Two identical runs on one --out: the second, even with --resume, is
+    refused at once instead of redoing the first's work."""
+    from jaxrail.errors import InputError
+    from jaxrail.io.files import exclusive_lock
+
+    out = tmp_path / "l.nc"
+    _partial(scenario, out, monkeypatch)
+    with exclusive_lock(out, "jaxrail ensemble") as lock:
+        assert lock == tmp_path / "l.nc.lock"
+        with pytest.raises(InputError, match=r"another jaxrail ensemble is writing it \(lock .*l\.nc\.lock, held by"):
+            run_ensemble(scenario, N, seed=5, chunk=8, lanes=LANES, out=out, resume=True, progress=False)
+    assert not (tmp_path / "l.nc.lock").exists()
+
+
+def test_disk_full_at_the_final_write_keeps_the_checkpoint(reference, tmp_path, monkeypatch, capsys):
+    """Item 10: the final write fails (the netCDF library's HDF error of a
+    full disk): one line naming the file, exit 3, the checkpoint kept; a
+    resume then writes the file without computing."""
+    _, ref_out = reference
+    out = tmp_path / "full.nc"
+
+    def to_netcdf(self, *a, **kw):
+        raise RuntimeError("NetCDF: HDF error")
+
+    monkeypatch.setattr(xr.Dataset, "to_netcdf", to_netcdf)
+    assert _ensemble_cli("--n", str(N), *CLI_ARGS, "--out", str(out)) == 3
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"jaxrail ensemble: error: could not write {out}: NetCDF: HDF error") and "\n" not in err
+    assert f"2 chunk(s), {N} of {N} launches, are kept in {checkpoint_dir(out)}/" in err
+    assert not out.exists() and not list(tmp_path.glob(".*.tmp"))
+    monkeypatch.undo()
+    assert _ensemble_cli("--n", str(N), *CLI_ARGS, "--out", str(out), "--resume", "--json") == 0
+    assert json.loads(capsys.readouterr().out)["computed"] == 0
+    assert out.read_bytes() == ref_out.read_bytes()
+
+
+def test_out_is_checked_before_any_launch(tmp_path, capsys):
+    """Item 9 and --force: an existing directory, /proc, an unrelated
+    existing file are refused at once, naming the user's path."""
+    unrelated = tmp_path / "notes.nc"
+    unrelated.write_text("my notes")
+    cases = [
+        ([str(tmp_path)], f"--out {tmp_path}: is a directory"),
+        (["/proc/x.nc"], "--out /proc/x.nc: cannot write in /proc"),
+        ([str(unrelated)], f"--out {unrelated}: exists; pass --force to replace it"),
+        ([str(unrelated), "--resume"], f"{unrelated}: exists but is not an ensemble file"),
+    ]
+    for args, words in cases:
+        assert _ensemble_cli("--n", str(N), *CLI_ARGS, "--out", *args) == 2
+        err = capsys.readouterr().err.strip()
+        assert words in err and err.count("\n") == 0 and ".tmp" not in err, err
+    assert unrelated.read_text() == "my notes"
+
+
+def test_force_replaces_an_existing_file(reference, tmp_path, capsys):
+    _, ref_out = reference
+    out = tmp_path / "f.nc"
+    out.write_text("old")
+    assert _ensemble_cli("--n", str(N), *CLI_ARGS, "--out", str(out), "--force") == 0
+    assert out.read_bytes() == ref_out.read_bytes()
+
+
+def test_sizes_are_bounded_before_anything_is_allocated(scenario, monkeypatch, capsys):
+    """Item 7: --n beyond memory is refused with how much and what to
+    change; --chunk and --lanes beyond n are clamped to it (no call padded
+    to 1e8 launches)."""
+    import jaxrail.studies.ensemble as E
+
+    assert _ensemble_cli("--n", "1000000000000", "--no-progress") == 2
+    err = capsys.readouterr().err
+    assert "--n 1000000000000" in err and "TiB of memory, more than the" in err and "lower --n" in err
+    seen = []
+
+    def run_launches(spec, indices, *, chunk=None, devices=None, progress=None):
+        seen.append((spec.lanes, chunk, E.per_device_batch(chunk, 1, spec.lanes)))
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(E, "run_launches", run_launches)
+    from jaxrail.errors import Interrupted
+
+    with pytest.raises(Interrupted, match="nothing was saved"):
+        run_ensemble(scenario, 8, chunk=10**8, lanes=10**8, devices=1, progress=False)
+    assert seen == [(8, 8, 8)]
