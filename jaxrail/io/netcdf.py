@@ -40,9 +40,10 @@ def trajectory_dataset(solution: Solution, config: dict, name: str = "") -> xr.D
         dims = ("time", "module") if values.ndim == 2 else ("time",)
         data[var] = (dims, values, {"units": unit, "long_name": long_name})
     data["current"] = ("time", np.asarray(states.current), {"units": "A", "long_name": "launcher current"})
-    ds = xr.Dataset(data, coords={"time": ("time", np.asarray(solution.ts), {"units": "s"})})
+    ds = xr.Dataset(data, coords={"time": ("time", np.asarray(solution.ts), {"units": "s", "long_name": "time"})})
     summary = solution.summary.to_dict()  # None for what the launch did not reach
     ds.attrs.update(
+        Conventions="CF-1.10",
         title=f"jaxrail launch {name}".strip(),
         jaxrail_version=__version__,
         config_json=json.dumps(config),

@@ -54,18 +54,24 @@ def basin_map(
     def grid_of(name):
         return out[name].reshape(shape)
 
-    from jaxrail.studies.dataset import LEAN_SIDE_ENCODING, lean_side_values
+    from jaxrail.studies.dataset import CONVENTIONS, LEAN_SIDE_ENCODING, OUTPUT_ATTRS, flag_attrs, lean_side_values
+
+    def variable(name, values, unit=None, long_name=None):
+        u, ln = OUTPUT_ATTRS.get(name, (unit, long_name))
+        return (("theta0", "x0"), values, {"units": unit or u, "long_name": long_name or ln, **flag_attrs(name)})
 
     data = {
-        "lean_side": (("theta0", "x0"), lean_side_values(grid_of("lean_side")), {"flag_meanings": "left none right"}),
-        "lean_mean": (("theta0", "x0"), grid_of("lean_mean"), {"units": "m"}),
-        "wear_difference": (("theta0", "x0"), grid_of("wear_right") - grid_of("wear_left"), {"units": "m"}),
-        "muzzle_velocity": (("theta0", "x0"), grid_of("muzzle_velocity"), {"units": "m/s"}),
-        "result": (("theta0", "x0"), grid_of("result").astype(np.int8), {}),
+        "lean_side": variable("lean_side", lean_side_values(grid_of("lean_side"))),
+        "lean_mean": variable("lean_mean", grid_of("lean_mean")),
+        "wear_difference": variable(
+            "wear_difference", grid_of("wear_right") - grid_of("wear_left"), "m", "front wear W_1 - W_2 at exit"
+        ),
+        "muzzle_velocity": variable("muzzle_velocity", grid_of("muzzle_velocity")),
+        "result": variable("result", grid_of("result").astype(np.int8)),
     }
     if "gouge_onset" in out:
-        data["gouge_onset"] = (("theta0", "x0"), grid_of("gouge_onset").astype(np.int8), {})
-        data["gouge_side"] = (("theta0", "x0"), grid_of("gouge_side").astype(np.int8), {})
+        data["gouge_onset"] = variable("gouge_onset", grid_of("gouge_onset").astype(np.int8))
+        data["gouge_side"] = variable("gouge_side", grid_of("gouge_side").astype(np.int8))
     import json
 
     from jaxrail._version import __version__
@@ -73,10 +79,11 @@ def basin_map(
     ds = xr.Dataset(
         data,
         coords={
-            "x0": ("x0", x0_values, {"units": "m"}),
-            "theta0": ("theta0", theta0_values, {"units": "rad"}),
+            "x0": ("x0", x0_values, {"units": "m", "long_name": "lateral start offset x0"}),
+            "theta0": ("theta0", theta0_values, {"units": "rad", "long_name": "start rotation theta0"}),
         },
         attrs={
+            "Conventions": CONVENTIONS,
             "title": f"jaxrail basin map of the leaning side, {scenario.name}",
             "scenario": scenario.name,
             "config_json": json.dumps(scenario.config),

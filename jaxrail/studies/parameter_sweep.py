@@ -195,6 +195,20 @@ def _finished_sweep(path: Path, points, key, values, n, seed, options, t0):
     return Ensemble(ds, 0, time.perf_counter() - t0, path)
 
 
+def _unit_of(key: str) -> str:
+    """The unit of `section.key` as written (`hump.A_h_mm`: mm)."""
+    from jaxrail.scenario.config import SCHEMA, SUFFIXES
+
+    section, _, name = key.partition(".")
+    if name in SCHEMA.get(section, {}):
+        unit = SCHEMA[section][name][0]
+        return "1" if unit == "-" else unit
+    for suffix in SUFFIXES:
+        if name.endswith(suffix):
+            return suffix[1:]
+    return "1"
+
+
 def _labels(values) -> list:
     """The sweep's values as its file records them: distributions as text,
     integers as integers, other numbers as floats."""
@@ -214,7 +228,14 @@ def combine_points(datasets, key: str, values) -> xr.Dataset:
     combined = xr.concat(datasets, dim="point", combine_attrs="drop_conflicts", data_vars="all", coords="minimal")
     labels = _labels(values)
     coord = np.array(labels, dtype=object if any(isinstance(v, str) for v in labels) else float)
-    combined = combined.assign_coords(sweep_value=("point", coord.astype(str) if coord.dtype == object else coord))
+    unit = _unit_of(key)
+    combined = combined.assign_coords(
+        sweep_value=(
+            "point",
+            coord.astype(str) if coord.dtype == object else coord,
+            {"units": unit, "long_name": f"the swept {key} (a value, or a distribution in {unit})"},
+        )
+    )
     combined.attrs.update(
         sweep_key=key,
         sweep_values_json=json.dumps(labels),

@@ -22,7 +22,7 @@ from jaxrail.scenario.config import Scenario
 from jaxrail.solve.engine import DEFAULT_LANES
 from jaxrail.studies.sampling import START_KEYS, Distribution, check_seed, sample_inputs
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: NaN where a launch did not reach the muzzle, CF flags and units throughout, chunk records
 
 
 # The source whose code decides the per-launch numbers (hashed into the

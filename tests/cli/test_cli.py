@@ -37,6 +37,7 @@ def test_simulate_json_out_and_plot(tmp_path, capsys):
     assert 0 < summary["exit_time"] < 3e-3 and summary["muzzle_velocity"] > 100
     ds = xr.open_dataset(out)
     assert ds["x"].attrs["units"] == "m" and ds["current"].attrs["units"] == "A"
+    assert ds.attrs["Conventions"].startswith("CF-") and all(v.attrs.get("units") for v in ds.variables.values())
     assert json.loads(ds.attrs["config_json"])["launcher"]["L_b"] == 0.5
     assert float(ds["y"][-1]) == pytest.approx(0.5, rel=1e-9)
     assert json.loads(ds.attrs["summary_json"])["num_steps"] == summary["num_steps"]

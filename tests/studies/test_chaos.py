@@ -173,3 +173,6 @@ def test_basin_map_is_mirror_symmetric(tmp_path):
     np.testing.assert_allclose(ds["lean_mean"].values, -ds["lean_mean"].values[::-1, ::-1], rtol=1e-6, atol=1e-12)
     png = plot_basin(ds, tmp_path / "basin.png")
     assert png.stat().st_size > 1000
+    from jaxrail.studies.dataset import cf_problems
+
+    assert cf_problems(ds) == []  # the basin file's units and flags too (issue 14)

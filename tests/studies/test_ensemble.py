@@ -22,7 +22,7 @@ from jaxrail.errors import ConfigError, ResumeError
 from jaxrail.scenario.config import load_scenario
 from jaxrail.solve.results import AT_MUZZLE, ResultCode
 from jaxrail.studies.checkpoint import checkpoint_dir
-from jaxrail.studies.dataset import load_ensemble
+from jaxrail.studies.dataset import cf_problems, load_ensemble
 from jaxrail.studies.ensemble import run_ensemble
 
 SHORT = ["launcher.L_b=0.5"]
@@ -532,3 +532,32 @@ def test_sizes_are_bounded_before_anything_is_allocated(scenario, monkeypatch, c
     with pytest.raises(Interrupted, match="nothing was saved"):
         run_ensemble(scenario, 8, chunk=10**8, lanes=10**8, devices=1, progress=False)
     assert seen == [(8, 8, 8)]
+
+
+def test_every_variable_of_the_file_has_units_and_every_flag_its_meanings(reference):
+    """The ensemble file's metadata (issue 14): units on each variable (the
+    step counters "1"), CF flags on each code, Conventions; read back from
+    the file itself."""
+    _, out = reference
+    ds = load_ensemble(out)
+    assert cf_problems(ds) == []
+    assert {"result", "lean_side", "gouge_side", "gouge_onset"} <= set(ds.data_vars)
+    assert ds["num_accepted"].attrs["units"] == "1" and ds["gouge_position"].attrs["units"] == "m"
+    assert ds["gouge_onset"].attrs["flag_meanings"] == "no_onset onset"
+    import netCDF4
+
+    with netCDF4.Dataset(out) as nc:
+        assert nc["lean_side"].dtype == np.int8 and nc["lean_side"]._FillValue == -128
+
+
+def test_the_check_finds_a_missing_unit(reference):
+    ens, _ = reference
+    ds = ens.dataset.copy()
+    ds["num_rejected"].attrs["units"] = ""
+    del ds["gouge_onset"].attrs["flag_meanings"]
+    del ds.attrs["Conventions"]
+    assert cf_problems(ds) == [
+        "no Conventions attribute",
+        "num_rejected has no units",
+        "gouge_onset has no flag_values/flag_meanings pair",
+    ]
