@@ -37,14 +37,43 @@ def positive_float(text: str) -> float:
     return v
 
 
-def _int_at_least(text: str, low: int, what: str) -> int:
+def _integer(text: str) -> int | None:
+    """An integer written as one (`4096`, `1_000`) or as a float with an
+    integral value (`1e12`, `4096.0`); None otherwise."""
+    text = text.strip()
     try:
-        v = int(text)
+        return int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected {what}, got {excerpt(text)}") from None
-    if v < low:
+        pass
+    try:
+        v = float(text)
+    except ValueError:
+        return None
+    return int(v) if v.is_integer() and abs(v) < 2**63 else None
+
+
+def _int_in(text: str, low: int, high: int | None, what: str) -> int:
+    v = _integer(text)
+    if v is None or v < low or (high is not None and v > high):
         raise argparse.ArgumentTypeError(f"expected {what}, got {excerpt(text)}")
     return v
+
+
+def _int_at_least(text: str, low: int, what: str) -> int:
+    return _int_in(text, low, None, what)
+
+
+def int_in(low: int, high: int, what: str = ""):
+    """An argparse type for an integer in [low, high] (`1e3` accepted),
+    saying the range when refused: the bound every count option should have
+    (how many values, refits, probes ...), so that no option asks for
+    unbounded work."""
+    what = what or f"an integer in [{low}, {high}]"
+
+    def parse(text: str) -> int:
+        return _int_in(text, low, high, what)
+
+    return parse
 
 
 def positive_int(text: str) -> int:

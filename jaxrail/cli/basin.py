@@ -82,6 +82,10 @@ def run(args) -> int:
         g = np.linspace(lo, hi, n)
         return 0.5 * (g - g[::-1]) if lo == -hi else g  # a centred grid: exact mirror pairs
 
+    from jaxrail.studies.ensemble import DEFAULT_CHUNK, ensemble_memory
+
+    cells = args.x0_mm[2] * args.theta0_deg[2]
+    ensemble_memory(cells, min(cells, DEFAULT_CHUNK), 4, grid=True)  # before the grid is made
     x0 = grid(*args.x0_mm) * 1e-3
     theta0 = np.radians(grid(*args.theta0_deg))
     t0 = time.perf_counter()

@@ -129,8 +129,16 @@ def parse_thresholds(items) -> dict:
             raise InputError(f"--threshold {name}: expected a number, got {excerpt(value)}") from None
         if not v > 0 or v == float("inf"):
             raise InputError(f"--threshold {name}: expected a positive number, got {excerpt(value)}")
+        hi = THRESHOLD_MAX[name]
+        if v > hi:
+            raise InputError(f"--threshold {name}: at most {hi:g} (SI), got {v:g}")
         out[name] = v
     return out
+
+
+# the largest threshold that means anything (SI): a speed below light's, an
+# impedance and pressures far beyond any material's, so that Z v_n stays finite
+THRESHOLD_MAX = {"v_g": 3e8, "Z": 1e12, "p_impact": 1e15, "p_contact": 1e15}
 
 
 def ensemble_options(args) -> dict:

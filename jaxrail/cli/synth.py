@@ -50,15 +50,21 @@ def register(sub) -> None:
     p.set_defaults(run=run)
 
 
+MAX_PROBES = 1000  # B-dot probes along the barrel
 SAMPLE_BYTES = 8 * 24  # per current sample: the time, the clean and noisy current, their CSV text and copies
 
 
 def check_sizes(args, scenario) -> None:
     """The output folder and the memory of the current record (t_max / --dt
     samples at most), before anything is computed."""
+    from jaxrail.errors import InputError
     from jaxrail.io.files import check_output_dir
     from jaxrail.io.resources import require_memory
 
+    if args.probes > MAX_PROBES:
+        raise InputError(f"--probes {args.probes}: at most {MAX_PROBES}")
+    if args.current_noise > 1e8 or args.arrival_noise > 1.0:
+        raise InputError("--current-noise must be at most 1e8 A and --arrival-noise at most 1 s (a launch's scale)")
     names = ["current.csv", "bdot.csv", "truth.json"] + (["rogowski_raw.csv", "bdot_raw.csv"] if args.raw else [])
     check_output_dir(args.out, "--out", names, force=args.force)
     samples = float(scenario.config["solver"]["t_max"]) / args.dt

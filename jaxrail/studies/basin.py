@@ -26,13 +26,23 @@ def basin_map(
     gouging onset and its side when the engine reports them."""
     from tqdm.auto import tqdm
 
-    from jaxrail.studies.ensemble import run_inputs
+    from jaxrail.solve.engine import DEFAULT_LANES
+    from jaxrail.studies.ensemble import DEFAULT_CHUNK, _local_devices, ensemble_memory, run_inputs
+    from jaxrail.studies.sampling import validate_inputs
     from jaxrail.studies.spec import EnsembleSpec
 
     x0_values = np.asarray(x0_values, dtype=float)
     theta0_values = np.asarray(theta0_values, dtype=float)
+    n = x0_values.size * theta0_values.size
+    if n == 0:
+        raise ValueError("basin: the grid has no start")
+    # a grid in calls of DEFAULT_CHUNK (its numbers do not depend on the
+    # calls), its memory bounded, every start held to the scenario's bounds
+    chunk = min(int(chunk or DEFAULT_CHUNK), n)
+    ensemble_memory(n, chunk, 4, grid=True)
     T, X = np.meshgrid(theta0_values, x0_values, indexing="ij")
-    n = X.size
+    validate_inputs(scenario, {"start.x0": X.ravel(), "start.theta0": T.ravel()}, what="basin grid")
+    lanes = min(int(lanes or DEFAULT_LANES), -(-chunk // len(_local_devices(devices))))
     spec = EnsembleSpec(scenario, 0, (), lanes)
     start = scenario.config["start"]
     grid = {
@@ -48,7 +58,7 @@ def basin_map(
     import sys
 
     with tqdm(total=n, desc=f"basin {scenario.name}", unit="launch", file=sys.stderr, disable=not progress) as bar:
-        out = run_inputs(spec, inputs_of, np.arange(n), chunk=chunk or n, devices=devices, progress=bar)
+        out = run_inputs(spec, inputs_of, np.arange(n), chunk=chunk, devices=devices, progress=bar)
     shape = X.shape
 
     def grid_of(name):

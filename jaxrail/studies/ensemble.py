@@ -389,23 +389,25 @@ ENGINE_BYTES_PER_LAUNCH = 8 * 1024
 DRAW_BLOCK = 1 << 20  # launches whose inputs are drawn at once
 
 
-def ensemble_memory(n: int, chunk: int, n_inputs: int) -> int:
+def ensemble_memory(n: int, chunk: int, n_inputs: int, grid: bool = False) -> int:
     """The memory an ensemble of n launches in calls of `chunk` needs
     [bytes]; InputError (one line: how much, which option) if more than is
     available. The run holds every launch's inputs and outputs until the
     file is written (about 0.8 kB a launch), so --n is bounded by memory:
-    a larger study is several ensembles (other --seed values)."""
+    a larger study is several ensembles (other --seed values). grid: the
+    launches are a basin map's grid of starts (its message)."""
     per_launch = KEPT_OUTPUTS * KEPT_BYTES_PER_OUTPUT + 2 * 8 * n_inputs
     kept, call = n * per_launch, chunk * ENGINE_BYTES_PER_LAUNCH
-    if kept >= call:
-        fit = max(1, (available_memory() - call) // per_launch)
-        require_memory(
-            kept + call,
-            f"--n {n}: an ensemble keeps every launch's inputs and outputs until its file is written, and {n} launches",
-            f"lower --n (about {fit:.3g} fit), or run the study as several ensembles of other --seed values",
-        )
-    else:
+    if kept < call:
         require_memory(kept + call, f"--chunk {chunk}: an engine call of {chunk} launches", "lower --chunk")
+        return kept + call
+    fit = max(1, (available_memory() - call) // per_launch)
+    if grid:
+        what, advice = f"a basin grid of {n} starts", f"use fewer grid points (about {fit:.3g} fit)"
+    else:
+        what = f"--n {n}: an ensemble keeps every launch's inputs and outputs until its file is written; it"
+        advice = f"lower --n (about {fit:.3g} fit), or run the study as several ensembles of other --seed values"
+    require_memory(kept + call, what, advice)
     return kept + call
 
 

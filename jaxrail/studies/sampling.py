@@ -207,7 +207,7 @@ def sample_inputs(distributions, seed: int, indices) -> dict[str, np.ndarray]:
     return {d.name: d.transform(u[:, b]) for b, d in enumerate(distributions)}
 
 
-def validate_inputs(scenario: Scenario, inputs: dict[str, np.ndarray], indices=None) -> None:
+def validate_inputs(scenario: Scenario, inputs: dict[str, np.ndarray], indices=None, what: str = "--vary") -> None:
     """Check the drawn values with the scenario schema's own rules (sign,
     accepted range, the cross-key bounds of `config.cross_check`); raise
     ConfigError naming the key and the first launch whose draw is not
@@ -226,13 +226,13 @@ def validate_inputs(scenario: Scenario, inputs: dict[str, np.ndarray], indices=N
     for name, values in inputs.items():
         bad = ~np.isfinite(values)
         if bad.any():
-            raise ConfigError(f"--vary {name}: launch {indices[int(np.argmax(bad))]} drew a non-finite value")
+            raise ConfigError(f"{what} {name}: launch {indices[int(np.argmax(bad))]} drew a non-finite value")
         section, key = name.split(".")
         for a in (int(np.argmin(values)), int(np.argmax(values))):
             try:
                 merge(base, {section: {key: float(values[a])}}, f"launch {indices[a]}")
             except ConfigError as e:
-                raise ConfigError(f"--vary: launch {indices[a]} drew {drawn(a, [name])}, not physical: {e}") from None
+                raise ConfigError(f"{what}: launch {indices[a]} drew {drawn(a, [name])}, not physical: {e}") from None
     if not CROSS_KEYS & set(inputs):
         return
     k = len(base["circuit"]["t_trigger"])
@@ -249,7 +249,7 @@ def validate_inputs(scenario: Scenario, inputs: dict[str, np.ndarray], indices=N
     if broken is not None:
         a, message = broken
         names = sorted(CROSS_KEYS & set(inputs))
-        raise ConfigError(f"--vary: launch {indices[a]} drew {drawn(a, names)}, not physical: {message}")
+        raise ConfigError(f"{what}: launch {indices[a]} drew {drawn(a, names)}, not physical: {message}")
 
 
 def apply_inputs(params, start, inputs: dict[str, np.ndarray]):

@@ -222,3 +222,24 @@ def test_a_broken_pipe_ends_quietly():
         p.stdout.close()  # the reader is gone before the result is written
         err = p.stderr.read()
     assert p.returncode == 3 and err == b""
+
+
+def test_counts_accept_integral_floats_and_every_grid_start_is_bounded(capsys):
+    """`--n 1e12` is the integer it says (then refused by its memory); a
+    basin grid is held to the scenario's bounds (a start outside the bore)
+    and to memory; thresholds to what a pressure or speed can be."""
+    from jaxrail.cli._common import int_in, positive_int
+
+    assert positive_int("1e3") == 1000 and positive_int("4096") == 4096 and int_in(0, 10)("1e1") == 10
+    for bad in ("1.5", "0", "1e400", "nan", "x"):
+        with pytest.raises(Exception, match="expected"):
+            positive_int(bad)
+    for args, words in [
+        (["ensemble", "--example", "4", "--n", "1e12", "--no-progress"], "--n 1000000000000"),
+        (["basin", "--example", "4", "--x0-mm=-1000,1000,3", "--theta0-deg=0,0,1"], "basin grid: launch 0 drew"),
+        (["basin", "--example", "4", "--x0-mm=-1,1,100000000", "--theta0-deg=0,0,1000000"], "a basin grid of 1"),
+        (["ensemble", "--example", "4", "--n", "8", "--threshold", "Z=1e300"], "--threshold Z: at most 1e+12"),
+    ]:
+        assert main(args) == 2
+        err = capsys.readouterr().err.strip()
+        assert words in err and err.count("\n") == 0, err
