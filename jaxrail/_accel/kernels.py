@@ -378,17 +378,37 @@ def _compile(source: str) -> Path:
     library = directory / f"lane_{key}.so"
     if library.exists():
         return library
-    directory.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=directory) as tmp:
-        src = Path(tmp) / "kernel.cc"
-        src.write_text(source)
-        built = Path(tmp) / "kernel.so"
-        cmd = [cxx, *CXX_FLAGS, "-I", jax.ffi.include_dir(), str(src), "-o", str(built)]
-        done = subprocess.run(cmd, capture_output=True, text=True)
-        if done.returncode != 0:
-            raise KernelUnavailable(f"{cxx} failed on the generated kernel: {done.stderr.strip()[:2000]}")
-        os.replace(built, library)  # atomic: a concurrent build writes the same file
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=directory) as tmp:
+            src = Path(tmp) / "kernel.cc"
+            src.write_text(source)
+            built = Path(tmp) / "kernel.so"
+            cmd = [cxx, *CXX_FLAGS, "-I", jax.ffi.include_dir(), str(src), "-o", str(built)]
+            done = subprocess.run(cmd, capture_output=True, text=True)
+            if done.returncode != 0:
+                raise KernelUnavailable(f"{cxx} failed on the generated kernel: {done.stderr.strip()[:2000]}")
+            os.replace(built, library)  # atomic: a concurrent build writes the same file
+    except OSError as e:  # an unwritable or missing JAXRAIL_KERNEL_DIR, a full disk
+        raise KernelUnavailable(
+            f"cannot build a kernel in {directory} ({e.strerror or e}); set JAXRAIL_KERNEL_DIR"
+        ) from None
     return library
+
+
+def _load(source: str) -> ctypes.CDLL:
+    """The compiled library of `source`; a cached library that does not load
+    (truncated, say) is removed and built again, once."""
+    path = _compile(source)
+    try:
+        return ctypes.CDLL(str(path))
+    except OSError:
+        path.unlink(missing_ok=True)
+    path = _compile(source)
+    try:
+        return ctypes.CDLL(str(path))
+    except OSError as e:
+        raise KernelUnavailable(f"cannot load the kernel {path} ({e})") from None
 
 
 _REGISTERED: dict[str, str] = {}  # FFI target name -> its C++ source (to read it: print one)
@@ -419,7 +439,7 @@ def lane_kernel(fn, *example):
     symbol = f"jaxrail_lane_{hashlib.sha256((source + ' '.join(CXX_FLAGS)).encode()).hexdigest()[:20]}"
     if symbol not in _REGISTERED:
         source = source.replace("@SYMBOL@", symbol)
-        library = ctypes.CDLL(str(_compile(source)))
+        library = _load(source)
         _LIBRARIES.append(library)
         jax.ffi.register_ffi_target(symbol, jax.ffi.pycapsule(getattr(library, symbol)), platform="cpu")
         _REGISTERED[symbol] = source

@@ -195,9 +195,23 @@ def enable_compilation_cache() -> None:
     import jax
 
     cache = os.environ.get("JAXRAIL_CACHE_DIR", str(Path.home() / ".cache" / "jaxrail" / "jax"))
-    if cache:
-        jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    if not cache:
+        return
+    try:  # a cache folder that cannot be written: one line, and run without it
+        Path(cache).mkdir(parents=True, exist_ok=True)
+        probe = Path(cache) / f".probe-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        import sys
+
+        print(
+            f"jaxrail: warning: no compilation cache ({cache}: {e.strerror or e}); set JAXRAIL_CACHE_DIR",
+            file=sys.stderr,
+        )
+        return
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 def table_value(value) -> str:

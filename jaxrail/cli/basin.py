@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 
@@ -40,8 +41,8 @@ def grid_spec(text: str) -> tuple[float, float, int]:
             raise ValueError
     except (ValueError, IndexError):
         raise argparse.ArgumentTypeError(f"expected LO,HI,N (e.g. -0.2,0.2,21), got {excerpt(text)}") from None
-    if n < 1 or not hi >= lo:
-        raise argparse.ArgumentTypeError(f"expected LO <= HI and N >= 1, got {excerpt(text)}")
+    if n < 1 or not hi >= lo or not (math.isfinite(lo) and math.isfinite(hi)):
+        raise argparse.ArgumentTypeError(f"expected finite LO <= HI and N >= 1, got {excerpt(text)}")
     return lo, hi, n
 
 

@@ -191,7 +191,8 @@ def _check(section: str, key: str, value, factor: float, given: str | None = Non
                         f"{section}.{given} must lie in [{lo / factor:g}, {hi / factor:g}] ({name} in "
                         f"[{lo:g}, {hi:g}] {unit}, {where}), got {v / factor:g}"
                     )
-                raise ConfigError(f"{name} must lie in [{lo:g}, {hi:g}] {unit}, {where}, got {v:g}")
+                in_unit = "" if unit == "-" else f" {unit}"
+                raise ConfigError(f"{name} must lie in [{lo:g}, {hi:g}]{in_unit}, {where}, got {v:g}")
     return items if is_list else items[0]
 
 

@@ -151,3 +151,15 @@ def test_engine_falls_back_to_xla_without_a_compiler(monkeypatch, tmp_path):
     xla = engine.run_batch(params, starts, **opts, rtol=1.1e-6, fused=False)
     for a, b in zip(jax.tree_util.tree_leaves(fallback), jax.tree_util.tree_leaves(xla), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_an_unwritable_kernel_folder_means_xla_kernels_not_an_error(monkeypatch):
+    """JAXRAIL_KERNEL_DIR that cannot be written (issue 14): KernelUnavailable,
+    which the engine turns into one warning and XLA's kernels."""
+    import shutil
+
+    if shutil.which("g++") is None:
+        pytest.skip("no C++ compiler")
+    monkeypatch.setenv("JAXRAIL_KERNEL_DIR", "/proc/jaxrail-kernels")
+    with pytest.raises(kernels.KernelUnavailable, match="cannot build a kernel in /proc/jaxrail-kernels"):
+        kernels._compile("// a source no cache holds\n" + str(__import__("os").getpid()))

@@ -243,3 +243,12 @@ def test_counts_accept_integral_floats_and_every_grid_start_is_bounded(capsys):
         assert main(args) == 2
         err = capsys.readouterr().err.strip()
         assert words in err and err.count("\n") == 0, err
+
+
+def test_an_unwritable_compilation_cache_is_one_warning():
+    env = dict(__import__("os").environ, JAXRAIL_CACHE_DIR="/proc/jaxrail-cache")
+    r = subprocess.run(
+        [sys.executable, "-m", "jaxrail", "config", "show", "--json"], capture_output=True, text=True, env=env
+    )
+    assert r.returncode == 0 and json.loads(r.stdout)["name"] == "defaults"
+    assert r.stderr.count("\n") == 1 and "no compilation cache (/proc/jaxrail-cache" in r.stderr
