@@ -144,6 +144,14 @@ def main(argv=None) -> int:
         print(f"{name}: {one_line(message)}", file=sys.stderr)
         return code
 
+    if sys.stderr is None:  # closed (2>&-): messages go nowhere, never into stdout's result
+        sys.stderr = open(os.devnull, "w")  # noqa: SIM115 - for the life of the process
+    for stream in (sys.stdout, sys.stderr):  # an encoding without a character (PYTHONIOENCODING=ascii) escapes it
+        if hasattr(stream, "reconfigure"):
+            try:
+                stream.reconfigure(errors="backslashreplace")
+            except (ValueError, OSError):
+                pass
     if _stdout_closed():
         return fail(EXIT_OUTPUT, "error: standard output is closed: nothing to print the result to (redirect it)")
     enable_compilation_cache()

@@ -252,3 +252,9 @@ def test_an_unwritable_compilation_cache_is_one_warning():
     )
     assert r.returncode == 0 and json.loads(r.stdout)["name"] == "defaults"
     assert r.stderr.count("\n") == 1 and "no compilation cache (/proc/jaxrail-cache" in r.stderr
+
+
+def test_a_closed_stderr_never_puts_messages_into_stdout():
+    cmd = f"{sys.executable} -m jaxrail config show --set start.x0=9 --json 2>&-"
+    r = subprocess.run(["bash", "-c", cmd], stdout=subprocess.PIPE, text=True)
+    assert r.returncode == 2 and r.stdout == ""
