@@ -54,13 +54,19 @@ def run(args) -> int:
         from jaxrail.io.files import check_output_dir
 
         check_output_dir(args.out, "--out", OUT_FILES, force=args.force)  # before anything is computed
+    from jaxrail.cli.simulate import simulate_memory
+    from jaxrail.scenario.config import load_scenario
+
+    simulate_memory(load_scenario(example=4, overrides=args.set), copies=11)  # the eleven, before any runs
     runs = paper.run_examples(overrides=args.set, progress=True)  # a bad --set fails before compiling
-    if args.out:
+    summaries = paper.summaries(runs)
+    failed = [k for k, s in summaries.items() if s["result"] != "muzzle"]
+    if args.out and failed:  # the figures and Table 4 are of launches that reached the muzzle
+        print(f"jaxrail examples: nothing written to {args.out}: not every example reached the muzzle", file=sys.stderr)
+    elif args.out:
         paths = paper.write_outputs(runs, args.out)
         for path in paths.values():
             print(f"written {path}", file=sys.stderr)
-    summaries = paper.summaries(runs)
-    failed = [k for k, s in summaries.items() if s["result"] != "muzzle"]
     if args.json:
         print_json(summaries)
     else:

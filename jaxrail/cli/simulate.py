@@ -46,18 +46,19 @@ def _raw():
     return argparse.RawDescriptionHelpFormatter
 
 
-def simulate_memory(scenario) -> int:
+def simulate_memory(scenario, copies: int = 1) -> int:
     """The memory `simulate` needs for this scenario [bytes], InputError if
     more than is available: its dense solution keeps every step (the
     solver's stages and state, for solver.max_steps steps) and its output
-    n_save states (with the evaluation's copies)."""
+    n_save states (with the evaluation's copies); `copies` launches at once
+    (the examples' vmapped batches)."""
     from jaxrail.io.resources import require_memory
 
     solver = scenario.config["solver"]
     m = 2 * len(scenario.config["circuit"]["t_trigger"]) + 9  # state components (M1)
     stages = {"tsit5": 7, "dopri5": 7, "dopri8": 14}[solver["method"]]
     per_step, per_save = 8 * m * (stages + 3), 8 * m * 16
-    dense, saved = int(solver["max_steps"]) * per_step, int(solver["n_save"]) * per_save
+    dense, saved = copies * int(solver["max_steps"]) * per_step, copies * int(solver["n_save"]) * per_save
     if saved >= dense:
         what, advice = f"solver.n_save = {solver['n_save']}: the trajectory's output times", "lower solver.n_save"
     else:

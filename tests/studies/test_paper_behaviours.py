@@ -254,3 +254,31 @@ def test_examples_command_writes_figures_table_and_one_json_object(runs, tmp_pat
     assert json.loads((tmp_path / "summaries.json").read_text()) == out
     assert not list(tmp_path.glob(".*.tmp"))
     assert math.isfinite(out["08"]["lean_mean"])
+
+
+def test_examples_command_with_a_failed_example_exits_1_and_writes_nothing(runs, tmp_path, monkeypatch, capsys):
+    """An example short of the muzzle (issue 14, item 1): '-' for what it
+    did not reach, one line on stderr, exit 1, no figures or Table 4."""
+    import dataclasses
+
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from jaxrail import cli
+    from jaxrail.solve.results import ResultCode
+
+    failed = dict(runs)
+    sol = runs[3].solution
+    summary = eqx.tree_at(
+        lambda s: (s.result, s.muzzle_velocity, s.exit_time),
+        sol.summary,
+        (jnp.asarray(ResultCode.NO_EXIT, jnp.int32), jnp.asarray(jnp.nan), jnp.asarray(jnp.nan)),
+    )
+    failed[3] = dataclasses.replace(runs[3], solution=eqx.tree_at(lambda s: s.summary, sol, summary))
+    monkeypatch.setattr(paper, "run_examples", lambda **kw: failed)
+    assert cli.main(["examples", "--out", str(tmp_path)]) == 1
+    cap = capsys.readouterr()
+    row = next(line for line in cap.out.splitlines() if line.startswith("03"))
+    assert row.split()[1] == "-" and row.split()[-1] == "no_exit"
+    assert "No.03 did not reach the muzzle (no_exit)" in cap.err and "nothing written to" in cap.err
+    assert not list(tmp_path.iterdir())
