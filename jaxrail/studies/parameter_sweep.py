@@ -227,7 +227,10 @@ def combine_points(datasets, key: str, values) -> xr.Dataset:
     hashes = [d.attrs["config_hash"] for d in datasets]
     combined = xr.concat(datasets, dim="point", combine_attrs="drop_conflicts", data_vars="all", coords="minimal")
     labels = _labels(values)
-    coord = np.array(labels, dtype=object if any(isinstance(v, str) for v in labels) else float)
+    if any(isinstance(v, str) for v in labels):
+        coord = np.array(labels, dtype=object)
+    else:
+        coord = np.array(labels, dtype=np.int64 if all(isinstance(v, int) for v in labels) else float)
     unit = _unit_of(key)
     combined = combined.assign_coords(
         sweep_value=(

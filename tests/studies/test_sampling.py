@@ -190,6 +190,7 @@ def test_integer_keys_can_be_swept(monkeypatch):
     out = sweep(load_scenario(example=4), key, values, 2, progress=False)
     assert seen == [100, 200] and all(type(v) is int for v in seen)
     assert json.loads(out.dataset.attrs["sweep_values_json"]) == [100, 200]
+    assert out.dataset["sweep_value"].dtype == np.int64  # --json's sweep_values: [100, 200]
     # an integral float is that integer; a fraction is not
     assert load_scenario(overrides=[{"solver": {"max_steps": 100.0}}]).config["solver"]["max_steps"] == 100
     with pytest.raises(ConfigError, match="positive integer"):
