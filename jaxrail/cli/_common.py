@@ -167,7 +167,9 @@ def add_scenario_args(p: argparse.ArgumentParser, tolerances: bool = True) -> No
     g.add_argument(
         "--example", type=example_number, metavar="NN", help="the paper's example No.NN (1..11, docs/model.md M10)"
     )
-    g.add_argument("--config", metavar="FILE", help="scenario TOML file (see `jaxrail config show`)")
+    g.add_argument(
+        "--config", metavar="FILE", help="scenario TOML file ('-': standard input; see `jaxrail config show`)"
+    )
     p.add_argument(
         "--set",
         action="append",
