@@ -232,18 +232,26 @@ CROSS_KEYS = frozenset(
 def cross_check(get, n: int) -> tuple[int, str] | None:
     """The bounds that tie keys together (docs/model.md, Accepted ranges),
     for n launches at once: `get(section, key)` gives a key's SI values as a
-    float array of shape (n,), circuit keys (n, K). Returns (the first
-    launch that breaks a rule, the message naming the keys and the bound),
-    or None. `_check_consistency` runs it on one scenario and
+    float array of shape (n,), circuit keys (n, K) or (n, 1) (a key the same
+    for every launch may give one row instead of n: NumPy broadcasts it, so
+    nothing of size n x K is made unless a circuit key varies). Returns (the
+    first launch that breaks a rule, the message naming the keys and the
+    bound), or None. `_check_consistency` runs it on one scenario and
     `jaxrail.studies.sampling.validate_inputs` on the drawn inputs, so the
     rules are stated once."""
+    del n  # the rows are the arrays' own
+
+    def rows(a) -> np.ndarray:
+        a = np.asarray(a)
+        return a.reshape(a.shape[0], -1) if a.ndim else a.reshape(1, 1)
 
     def first(bad) -> int | None:
-        bad = np.asarray(bad).reshape(n, -1).any(axis=1)
+        bad = rows(bad).any(axis=1)
         return int(np.argmax(bad)) if bad.any() else None
 
     def at(a, j):
-        return float(np.asarray(a).reshape(n, -1)[j].max()) if np.ndim(a) else float(a)
+        r = rows(a)
+        return float(r[min(j, r.shape[0] - 1)].max())
 
     mu_s, mu_d = get("friction", "mu_s"), get("friction", "mu_d")
     if (j := first(mu_d > mu_s)) is not None:

@@ -237,13 +237,13 @@ def validate_inputs(scenario: Scenario, inputs: dict[str, np.ndarray], indices=N
         return
     k = len(base["circuit"]["t_trigger"])
 
-    def get(section, key):
+    def get(section, key):  # a varied key: one row per launch; the others one row (broadcast)
         name = f"{section}.{key}"
         if name in inputs:
             v = np.asarray(inputs[name], dtype=float)
-            return np.broadcast_to(v[:, None], (n, k)) if section == "circuit" else v
+            return v[:, None] if section == "circuit" else v
         v = np.asarray(base[section][key], dtype=float)
-        return np.broadcast_to(v, (n, k)) if section == "circuit" else np.broadcast_to(v, (n,))
+        return np.broadcast_to(v, (1, k)) if section == "circuit" else v.reshape(1)
 
     broken = cross_check(get, n)
     if broken is not None:
