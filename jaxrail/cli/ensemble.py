@@ -6,7 +6,8 @@ import argparse
 import sys
 import time
 
-from jaxrail.cli._common import add_scenario_args, positive_int, scenario_from_args
+from jaxrail.cli._common import add_force, add_max_failed, add_scenario_args, positive_int, scenario_from_args
+from jaxrail.errors import excerpt
 
 HELP = """Run N launches with random inputs and report gouging statistics (docs/model.md M11).
 
@@ -20,8 +21,15 @@ bit-identical whatever --chunk, --devices or --resume.
 
 --out writes one netCDF file (dimension `launch`: inputs in_*, outputs, result
 codes; config, seed, distributions and versions as attributes); a killed run
-continues with the same command and --resume. --sweep key=v1,v2,... runs one
-ensemble per value (dimension `point`).
+continues with the same command and --resume (each checkpoint chunk is
+verified: a damaged one is set aside and run again, one of another run
+refused). An existing --out is refused unless --resume (a finished file of
+the same run is returned as it is) or --force (replaced, any checkpoint
+discarded); a second run on the same --out while one runs is refused (the
+lock FILE.nc.lock). --sweep key=v1,v2,... runs one ensemble per value
+(dimension `point`). The run keeps every launch's inputs and outputs in
+memory (about 0.8 kB a launch): a --n or --chunk that would need more than
+the memory available is refused at once, saying how much.
 
 --json prints one object: n, completed, failed, result_counts,
 gouging_probability, gouging_probability_ci [lo, hi], gouging_count,
@@ -29,16 +37,25 @@ gouging_side_fractions, onset_position_quantiles [m], onset_time_quantiles [s],
 lean_right_fraction, lean_left_fraction, lean_none_fraction, mean_steps, rtol,
 atol, seed, computed (launches run by this call), wall_time [s],
 trajectories_per_second (computed / wall_time), devices, out. With --sweep the
-statistics are lists over the points, beside sweep_key and sweep_values."""
+statistics are lists over the points, beside sweep_key and sweep_values.
+
+A launch that did not reach the muzzle keeps its result code (no_exit,
+max_steps, failed) and NaN for what it did not reach; the statistics are over
+the launches that did. The command exits 1, saying so on stderr, when none
+did or more than --max-failed of them did not (default 0: any failure).
+
+Exit codes: 0 done, 1 launches failed (above), 2 bad input (nothing run), 3
+the results file could not be written (the checkpoint is kept), 130
+interrupted (the checkpoint is kept: rerun with --resume)."""
 
 
 def seed_int(text: str) -> int:
     try:
         v = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer seed in [0, 2^32), got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected an integer seed in [0, 2^32), got {excerpt(text)}") from None
     if not 0 <= v < 2**32:
-        raise argparse.ArgumentTypeError(f"expected an integer seed in [0, 2^32), got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected an integer seed in [0, 2^32), got {excerpt(text)}")
     return v
 
 
@@ -72,8 +89,7 @@ def add_ensemble_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--devices",
         type=positive_int,
-        help="use the first N local devices (default: all; on CPU, JAX_NUM_CPU_DEVICES=N or XLA_FLAGS="
-        "--xla_force_host_platform_device_count=N splits the cores into N devices)",
+        help="use the first N local devices (default: all; on CPU one device per usable core)",
     )
     p.add_argument("--scheduler", metavar="ADDRESS", help="run the chunks on a dask.distributed scheduler")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
@@ -91,8 +107,10 @@ def register(sub) -> None:
     p.add_argument("--sweep", metavar="KEY=V1,V2,...", help="one ensemble per value of a key (or distribution)")
     p.add_argument("--out", metavar="FILE.nc", help="results file (netCDF); checkpoints in FILE.nc.partial/")
     p.add_argument("--resume", action="store_true", help="continue a killed run of the same configuration")
+    add_force(p)
     p.add_argument("--json", action="store_true", help="print the statistics as one JSON object on stdout")
-    p.set_defaults(run=run)
+    add_max_failed(p)
+    p.set_defaults(run=run, many_launches=True)
 
 
 def parse_thresholds(items) -> dict:
@@ -104,15 +122,23 @@ def parse_thresholds(items) -> dict:
         name, _, value = item.partition("=")
         name = name.strip()
         if name not in known:
-            raise InputError(f"--threshold {item!r}: name must be one of {', '.join(known)}")
+            raise InputError(f"--threshold {excerpt(item)}: name must be one of {', '.join(known)}")
         try:
             v = float(value)
         except ValueError:
-            raise InputError(f"--threshold {name}: expected a number, got {value!r}") from None
+            raise InputError(f"--threshold {name}: expected a number, got {excerpt(value)}") from None
         if not v > 0 or v == float("inf"):
-            raise InputError(f"--threshold {name}: expected a positive number, got {value!r}")
+            raise InputError(f"--threshold {name}: expected a positive number, got {excerpt(value)}")
+        hi = THRESHOLD_MAX[name]
+        if v > hi:
+            raise InputError(f"--threshold {name}: at most {hi:g} (SI), got {v:g}")
         out[name] = v
     return out
+
+
+# the largest threshold that means anything (SI): a speed below light's, an
+# impedance and pressures far beyond any material's, so that Z v_n stays finite
+THRESHOLD_MAX = {"v_g": 3e8, "Z": 1e12, "p_impact": 1e15, "p_contact": 1e15}
 
 
 def ensemble_options(args) -> dict:
@@ -145,7 +171,7 @@ def connect(address):
 
 def run(args) -> int:
     scenario = scenario_from_args(args)
-    from jaxrail.cli._common import print_json
+    from jaxrail.cli._common import EXIT_FAILED, check_failed, print_json, print_table
     from jaxrail.errors import ConfigError, InputError
     from jaxrail.studies.ensemble import run_ensemble
     from jaxrail.studies.parameter_sweep import parse_sweep, sweep
@@ -153,6 +179,12 @@ def run(args) -> int:
 
     if args.resume and not args.out:
         raise InputError("--resume needs --out (the file whose checkpoint to continue)")
+    if args.resume and args.force:
+        raise InputError("--resume continues a run, --force discards it: give one of them")
+    if args.out is not None:
+        from jaxrail.io.files import check_output
+
+        check_output(args.out, "--out", force=args.force, exist_ok=args.resume)  # before anything is computed
     options = ensemble_options(args)
     client = connect(args.scheduler)
     t0 = time.perf_counter()
@@ -160,13 +192,13 @@ def run(args) -> int:
         if args.sweep:
             key, values = parse_sweep(args.sweep)
             ens = sweep(scenario, key, values, args.n, args.seed, args.vary, out=args.out, resume=args.resume,
-                        devices=args.devices, client=client, **options)  # fmt: skip
+                        overwrite=args.force, devices=args.devices, client=client, **options)  # fmt: skip
             points = summarize_sweep(ens.dataset)
             stats = {k: [p[k] for p in points] for k in points[0]}
             stats.update(sweep_key=key, sweep_values=stats.pop("sweep_value"))
         else:
             ens = run_ensemble(scenario, args.n, args.seed, args.vary, out=args.out, resume=args.resume,
-                               devices=args.devices, client=client, **options)  # fmt: skip
+                               overwrite=args.force, devices=args.devices, client=client, **options)  # fmt: skip
             stats = summarize(ens.dataset)
     except ConfigError:
         raise
@@ -188,15 +220,13 @@ def run(args) -> int:
     if args.json:
         print_json(stats)
     else:
-        _print_human(stats)
+        print_table(stats)
         if args.out:
             print(f"results written to {args.out}", file=sys.stderr)
-    return 0
-
-
-def _print_human(stats: dict) -> None:
-    width = max(map(len, stats))
-    for key, value in stats.items():
-        if isinstance(value, float):
-            value = f"{value:.6g}"
-        print(f"{key:<{width}}  {value}")
+    if args.sweep:
+        failed = [
+            check_failed("ensemble", counts, args.max_failed, f" at {stats['sweep_key']}={value}")
+            for counts, value in zip(stats["result_counts"], stats["sweep_values"], strict=True)
+        ]
+        return EXIT_FAILED if any(failed) else 0
+    return EXIT_FAILED if check_failed("ensemble", stats["result_counts"], args.max_failed) else 0

@@ -6,7 +6,14 @@ from __future__ import annotations
 import argparse
 import sys
 
-from jaxrail.cli._common import add_scenario_args, positive_int, scenario_from_args
+from jaxrail.cli._common import (
+    add_force,
+    add_max_failed,
+    add_scenario_args,
+    output_file,
+    positive_int,
+    scenario_from_args,
+)
 
 HELP = """Sobol' first-order and total indices, with bootstrap confidence intervals,
 of the gouging indicator and its continuous proxies, the leaning side, the
@@ -27,8 +34,10 @@ gouge_position [m] (L_b where no onset) and muzzle_velocity [m/s].
 --out writes the launches (inputs, outputs, the design's uniforms sobol_u) as
 a netCDF file. --json prints one object: indices {output: {input: {S1, S1_ci,
 ST, ST_ci}}} (inputs by their --vary keys), inputs, outputs, n, evaluations,
-complete (base rows whose launches all reached the muzzle), wall_time [s],
-seed, confidence, num_resamples, out."""
+complete (base rows whose launches all reached the muzzle), result_counts,
+wall_time [s], seed, confidence, num_resamples, out. Exit 1 when more
+launches than --max-failed allows did not reach the muzzle (their base rows
+are left out of the indices)."""
 
 
 def register(sub) -> None:
@@ -63,14 +72,16 @@ def register(sub) -> None:
     p.add_argument("--devices", type=positive_int, help="use the first N local devices (default: all)")
     p.add_argument("--resamples", type=positive_int, default=1000, help="bootstrap resamples (default 1000)")
     p.add_argument("--out", metavar="FILE.nc", help="write the launches of the design (netCDF)")
+    add_force(p)
+    add_max_failed(p)
     p.add_argument("--json", action="store_true", help="print the indices as one JSON object on stdout")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
-    p.set_defaults(run=run)
+    p.set_defaults(run=run, many_launches=True)
 
 
 def run(args) -> int:
     scenario = scenario_from_args(args)
-    from jaxrail.cli._common import print_json
+    from jaxrail.cli._common import EXIT_FAILED, check_failed, print_json
     from jaxrail.cli.ensemble import parse_thresholds
     from jaxrail.errors import ConfigError, InputError
     from jaxrail.studies.sensitivity import OUTPUTS, run_sensitivity
@@ -78,6 +89,7 @@ def run(args) -> int:
     thresholds = parse_thresholds(args.threshold)
     if args.n < 2:
         raise InputError(f"--n must be at least 2 (the base sample size), got {args.n}")
+    out_path = output_file(args.out, "--out", args)  # before anything is computed
     try:
         result = run_sensitivity(
             scenario,
@@ -90,7 +102,8 @@ def run(args) -> int:
             thresholds=thresholds,
             devices=args.devices,
             num_resamples=args.resamples,
-            out=args.out,
+            out=out_path,
+            overwrite=args.force,
             progress=not args.no_progress,
         )
     except ConfigError:
@@ -99,9 +112,10 @@ def run(args) -> int:
         raise InputError(str(e)) from None
     out = result.to_json()
     out.update(seed=args.seed, confidence=0.95, num_resamples=args.resamples, out=args.out)
+    failed = check_failed("sensitivity", result.result_counts(), args.max_failed)
     if args.json:
         print_json(out)
-        return 0
+        return EXIT_FAILED if failed else 0
     width = max(map(len, result.inputs))
     for name in OUTPUTS:
         print(f"{name}:")
@@ -117,4 +131,4 @@ def run(args) -> int:
     print(f"n {result.n}, {result.evaluations} launches ({result.complete} complete rows), {result.wall_time:.1f} s")
     if args.out:
         print(f"launches written to {args.out}", file=sys.stderr)
-    return 0
+    return EXIT_FAILED if failed else 0

@@ -8,7 +8,17 @@ import argparse
 import sys
 import time
 
-from jaxrail.cli._common import add_scenario_args, nonneg_int, positive_float, positive_int, scenario_from_args
+from jaxrail.cli._common import (
+    add_force,
+    add_max_failed,
+    add_scenario_args,
+    figure_file,
+    int_in,
+    output_file,
+    positive_float,
+    positive_int,
+    scenario_from_args,
+)
 
 HELP = """Design the taper of the bore, Delta_d (the inward shift of each rail at the
 muzzle) and its shape s (0: straight, docs/model.md M8), by forward-mode
@@ -33,7 +43,8 @@ gives the Pareto curve beside the gradient path (--plot).
 --json prints one object (SI): design {Delta_d, shape}, risk, muzzle_velocity,
 gouging_probability, gouging_probability_ci (95% Wilson), iterations,
 gradient_check, objective, budget, feasible, path, sweep, timing, n, seed,
-rtol, atol, wall_time, out. risk, muzzle_velocity and the gouging probability
+rtol, atol, wall_time, out, result_counts. Exit 1 when more of the chosen
+design's launches than --max-failed allows did not reach the muzzle. risk, muzzle_velocity and the gouging probability
 are those of the chosen design's ensemble (the numbers `jaxrail ensemble
 --set taper.Delta_d=... --set taper.shape=...` gives with the same --n,
 --seed and options)."""
@@ -67,24 +78,27 @@ def register(sub) -> None:
     p.add_argument("--width", type=positive_float, default=10e6, help="softplus width w of the pressure risk [Pa]")
     p.add_argument("--budget", type=positive_float, default=0.005,
                    help="largest fall of the mean muzzle velocity, a fraction of the untapered (0.005)")  # fmt: skip
-    p.add_argument("--iterations", type=nonneg_int, default=20, help="Adam steps (default 20)")
+    p.add_argument("--iterations", type=int_in(0, 10_000), default=20, help="Adam steps (default 20, at most 1e4)")
     p.add_argument("--learning-rate", type=positive_float, default=0.1, help="Adam step size, in mm and s (0.1)")
     p.add_argument("--start", type=_pair, default=(0.5e-3, 0.0), metavar="DELTA_D,SHAPE",
                    help="the first design, Delta_d [m] and shape [-] (default 0.0005,0)")  # fmt: skip
     p.add_argument("--max-delta-d", type=positive_float, default=2e-3, help="largest Delta_d [m] (default 0.002)")
-    p.add_argument("--sweep-points", type=nonneg_int, default=9, help="Delta_d values of the brute-force sweep (9)")
+    p.add_argument("--sweep-points", type=int_in(0, 1000), default=9,
+                   help="Delta_d values of the brute-force sweep (9, at most 1000)")  # fmt: skip
     p.add_argument("--fd-step", type=_pair, default=(1e-4, 0.1), metavar="H_DELTA_D,H_SHAPE",
                    help="central-difference steps of the gradient check (default 0.0001,0.1)")  # fmt: skip
     p.add_argument("--out", metavar="FILE.nc", help="write the chosen design's ensemble (netCDF)")
     p.add_argument("--plot", metavar="FILE.png", help="the Pareto figure: gradient path beside the sweep")
     p.add_argument("--json", action="store_true", help="print the design as one JSON object on stdout")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
-    p.set_defaults(run=run)
+    add_force(p)
+    add_max_failed(p)
+    p.set_defaults(run=run, many_launches=True)
 
 
 def run(args) -> int:
     scenario = scenario_from_args(args)
-    from jaxrail.cli._common import print_json
+    from jaxrail.cli._common import EXIT_FAILED, check_failed, print_json
     from jaxrail.cli.ensemble import parse_thresholds
     from jaxrail.errors import ConfigError, InputError
     from jaxrail.studies.taper import TaperProblem, design_taper
@@ -95,6 +109,15 @@ def run(args) -> int:
         raise InputError(f"--budget must lie in (0, 1), got {args.budget:g}")
     if args.fd_step[0] <= 0 or args.fd_step[1] <= 0:
         raise InputError(f"--fd-step must be two positive steps, got {args.fd_step}")
+    if not (0.0 <= args.start[0] <= args.max_delta_d and -1.0 <= args.start[1] <= 1.0):
+        raise InputError(
+            f"--start {args.start[0]:g},{args.start[1]:g}: Delta_d must lie in [0, --max-delta-d] and shape in [-1, 1]"
+        )
+    from jaxrail.studies.ensemble import ensemble_memory
+
+    ensemble_memory(args.n, args.n, len(args.vary) + 4)  # the ensemble and its forward-mode tangents, at once
+    out_path = output_file(args.out, "--out", args)  # before anything is computed
+    plot_path = figure_file(args.plot, "--plot", args)
     try:
         problem = TaperProblem(scenario, args.n, args.seed, tuple(args.vary), default_starts=not args.fixed_start,
                                objective=args.objective, thresholds=thresholds or None, width=args.width,
@@ -107,19 +130,21 @@ def run(args) -> int:
         raise
     except ValueError as e:
         raise InputError(str(e)) from None
-    if args.out:
+    if out_path:
         from jaxrail.io.netcdf import write_netcdf_atomic
 
-        write_netcdf_atomic(result.dataset, args.out)
-    if args.plot:
+        write_netcdf_atomic(result.dataset, out_path)
+    if plot_path:
         from jaxrail.studies.taper_plots import pareto_figure
 
-        pareto_figure(result, args.plot, title=f"{scenario.name}: taper design ({args.objective} risk)")
+        pareto_figure(result, plot_path, title=f"{scenario.name}: taper design ({args.objective} risk)")
     out = result.to_json()
     solver = scenario.config["solver"]
     out.update(objective=args.objective, risk_unit="m^2" if args.objective == "lean" else "Pa", n=args.n,
                seed=args.seed, rtol=solver["rtol"], atol=solver["atol"], wall_time=time.perf_counter() - t0,
-               out=args.out)  # fmt: skip
+               out=out_path, plot=plot_path)  # fmt: skip
+    counts = out["result_counts"] = result.result_counts()
+    failed = check_failed("taper", counts, args.max_failed, " of the chosen design")
     if args.json:
         print_json(out)
     else:
@@ -133,7 +158,7 @@ def run(args) -> int:
         for q in ("risk", "muzzle_velocity"):
             e = result.gradient_check[q]
             print(f"d {q:<15} forward mode {e['forward_mode']}, finite differences {e['finite_difference']}")
-        for label, path in (("ensemble", args.out), ("figure", args.plot)):
+        for label, path in (("ensemble", out_path), ("figure", plot_path)):
             if path:
                 print(f"{label} written to {path}", file=sys.stderr)
-    return 0
+    return EXIT_FAILED if failed else 0

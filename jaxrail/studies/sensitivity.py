@@ -168,8 +168,16 @@ class Sensitivity:
             "n": self.n,
             "evaluations": self.evaluations,
             "complete": self.complete,
+            "result_counts": self.result_counts(),
             "wall_time": self.wall_time,
         }
+
+    def result_counts(self) -> dict:
+        """{result label: launches} of the design (as `jaxrail ensemble`'s)."""
+        from jaxrail.solve.results import ResultCode
+
+        result = self.dataset["result"].values
+        return {code.label: int((result == code).sum()) for code in ResultCode}
 
 
 def design_inputs(scenario: Scenario, distributions, seed: int, u: np.ndarray, names: list[str]) -> dict:
@@ -206,6 +214,7 @@ def run_sensitivity(
     num_resamples: int = 1000,
     confidence: float = 0.95,
     out=None,
+    overwrite: bool = False,
     progress: bool = True,
 ) -> Sensitivity:
     """Sobol' indices of `OUTPUTS` for the declared inputs of an ensemble of
@@ -214,14 +223,16 @@ def run_sensitivity(
     `thresholds`, `devices` as `run_ensemble` (`chunk`: launches per engine
     call, default all of them up to `run_ensemble`'s chunk); `out`: the per-launch netCDF
     file (the design's uniforms in `sobol_u`, the inputs and outputs as an
-    ensemble file's, the design in the attribute `sensitivity_json`)."""
+    ensemble file's, the design in the attribute `sensitivity_json`),
+    checked before computing (an existing file only with `overwrite`); the
+    memory of the n (D + 2) launches is estimated first (`ensemble_memory`)."""
     import sys
 
     from tqdm.auto import tqdm
 
     from jaxrail.errors import InputError
     from jaxrail.studies.dataset import ensemble_dataset
-    from jaxrail.studies.ensemble import DEFAULT_CHUNK, run_inputs
+    from jaxrail.studies.ensemble import DEFAULT_CHUNK, ensemble_memory, run_inputs
     from jaxrail.studies.sampling import validate_inputs
     from jaxrail.studies.spec import make_spec
 
@@ -239,6 +250,13 @@ def run_sensitivity(
             "nothing to analyse: give --vary KEY=DIST (a fixed value is not an input), or drop --fixed-start"
         )
     spec = make_spec(scenario, seed, vary, default_starts=default_starts, lanes=lanes, thresholds=thresholds)
+    if out is not None:  # before anything is computed (the CLI checks it with --force first)
+        from jaxrail.io.files import check_output
+
+        check_output(out, "--out", force=overwrite)
+    # the design's launches held like an ensemble's, with its 2D uniforms each
+    launches = n * (len(names) + 2)
+    ensemble_memory(launches, min(launches, chunk or DEFAULT_CHUNK), len(distributions) + 2 * len(names))
     u = saltelli_uniforms(len(names), n, seed)
     rows = u.shape[0]
     inputs = design_inputs(scenario, distributions, seed, u, names)

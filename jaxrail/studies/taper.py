@@ -207,6 +207,13 @@ class TaperDesign:
     feasible: bool
     dataset: object = None
 
+    def result_counts(self) -> dict:
+        """{result label: launches} of the chosen design's ensemble."""
+        from jaxrail.solve.results import ResultCode
+
+        result = self.dataset["result"].values
+        return {code.label: int((result == code).sum()) for code in ResultCode}
+
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
         d.pop("dataset")

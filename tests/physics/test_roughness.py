@@ -180,15 +180,39 @@ def test_rough_vector_field_kernel_matches_xla(extra):
         ("roughness.seed=-1", "non-negative integer"),
         ("roughness.rms_um=-1", "must be >= 0"),
         ("roughness.coherence=1.5", "[0, 1]"),
-        ("roughness.wavelength_min=4.0", "wavelength_min must be smaller"),
+        (
+            "roughness.wavelength_min=4.0",
+            "roughness.wavelength_min (4 m) must be smaller than roughness.wavelength_max",
+        ),
         ('roughness.psd="pink"', "roughness.psd must be one of"),
         ("taper.shape=1.5", "taper.shape must lie in [-1, 1]"),
+        ("roughness.rms_um=2000", "roughness.rms_um must lie in [0, 1000]"),
+        ("roughness.modes=5000", "roughness.modes must be an integer in [1, 1024]"),
+        ("roughness.modes=8.0", None),  # an integral float is an integer (as solver.max_steps)
+        ("roughness.corr_length=0", "must be > 0"),
     ],
 )
 def test_roughness_section_is_validated(override, words):
+    """docs/model.md, Accepted ranges: every [roughness] key bounded, one line."""
+    if words is None:
+        assert load_scenario(example=4, overrides=[override]).config["roughness"]["modes"] == 8
+        return
     with pytest.raises(ConfigError, match=None) as err:
         load_scenario(example=4, overrides=[override])
     assert words in str(err.value) and "\n" not in str(err.value)
+
+
+def test_roughness_cross_bound_holds_for_the_scenario_and_each_draw():
+    """The cross-key bound 6 rms < d0 (docs/model.md, Accepted ranges), for
+    one scenario and launch by launch for --vary draws (naming the launch)."""
+    with pytest.raises(ConfigError, match=r"roughness.rms \(0.0006 m\) must be below launcher.d0 / 6"):
+        load_scenario(example=4, overrides=["launcher.d0=3e-3", "roughness.rms_um=600"])
+    scenario = load_scenario(example=4, overrides=["launcher.d0=3e-3"])
+    draws = {"roughness.rms": np.array([1e-4, 4.9e-4, 5.1e-4, 2e-4])}
+    sampling.validate_inputs(scenario, {"roughness.rms": draws["roughness.rms"][:2]})
+    with pytest.raises(ConfigError, match="launch 2 drew") as err:
+        sampling.validate_inputs(scenario, draws)
+    assert "\n" not in str(err.value)
 
 
 def test_roughness_keys_can_be_varied_but_not_its_switches():

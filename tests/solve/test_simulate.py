@@ -143,6 +143,30 @@ def test_failures_come_back_as_codes(no04):
     assert int(jaxrail.simulate(bad, no04.start, t_max=t_max).summary.result) == jaxrail.ResultCode.FAILED
 
 
+# barrels from 0.5 to 30 m, 12 m (issue 14: reported failed with an absolute
+# 1e-15 m tolerance, below float64's spacing there) and both sides of 8 and 16 m
+LONG_BARRELS = (0.5, 1.0, 2.0, 5.0, 8 - 1e-9, 8 + 1e-9, 10.0, 12.0, 14.0, 16 - 1e-9, 16 + 1e-9, 20.0, 25.0, 30.0)
+
+
+def test_long_barrels_reach_the_muzzle(no04):
+    """The muzzle root find (M6) stops on a tolerance relative to L_b: every
+    barrel from 0.5 to 30 m is reported reaching the muzzle, with the exit
+    state at y = L_b to a few ulp and the speed still rising with L_b."""
+    from jaxrail.solve.launch import MUZZLE_ATOL
+
+    assert MUZZLE_ATOL >= 10 * np.finfo(float).eps  # a relative tolerance float64 can meet
+    t_max = jnp.asarray(0.02)  # arrays: one compilation for every barrel
+    speeds = []
+    for L_b in LONG_BARRELS:
+        p = eqx.tree_at(lambda p: p.launcher.L_b, no04.params, jnp.asarray(L_b))
+        sol = jaxrail.simulate(p, no04.start, t_max=t_max, n_save=3)
+        assert int(sol.summary.result) == jaxrail.ResultCode.MUZZLE, L_b
+        assert abs(float(sol.states.y[-1]) - L_b) <= 4 * np.finfo(float).eps * L_b, L_b
+        assert float(sol.summary.exit_time) < 0.02
+        speeds.append(float(sol.summary.muzzle_velocity))
+    assert np.all(np.diff(speeds) > 0)
+
+
 def test_reference_launch_matches_model_md():
     """M9: the centred reference launch peaks near 520 kA, leaves after about
     3.5 ms near 1.75 km/s."""
@@ -156,14 +180,46 @@ def test_reference_launch_matches_model_md():
 @pytest.mark.parametrize("no", [4, 9])
 def test_agrees_with_independent_numpy_implementation(no):
     """jaxrail against benchmarks/baselines/model_numpy.py (written separately
-    from docs/model.md with scipy's RK45): within 0.1% in muzzle velocity, exit time
-    and peak current."""
+    from docs/model.md, scipy's RK45), axial and lateral: muzzle velocity, exit
+    time, peak current; the wear of each front corner, x and theta at exit,
+    max |x|, max |theta| and the lean (M11), with its side.
+
+    Both at rtol 1e-11. jaxrail's atol is 1e-15: the lean is integrated as a
+    state (in m^2, ~1e-4), and at atol 1e-12 its error is ~2e-6 of itself
+    (No.04), 5.6e-4 of No.09's small lean. RK45 does not run below atol
+    1e-12; its maxima and lean are sampled at 7 points inside every step from
+    its interpolant (at its steps alone, max |x| is low by 1.5e-5). jaxrail's
+    maxima are over its 20001 output times.
+
+    Measured (No.04 / No.09): muzzle velocity, exit time, peak current within
+    1.4e-10 / 1.3e-10 / 3.0e-9; W_1, W_2 at exit 5.7e-9 / 3.7e-8; x, theta
+    at exit 1.0e-8 / 2.0e-8; max |theta| 7.8e-8; max |x| 2.0e-6 / 7.0e-7
+    (jaxrail's output sampling: 9e-7 with 50001 times); lean 6.4e-10 / 1.4e-6.
+    Tolerances are those with 5-30x margin."""
     from benchmarks.baselines import model_numpy
 
-    ref = model_numpy.solve_scipy(model_numpy.example_params(no), rtol=1e-9, atol=1e-10)
-    out = jaxrail.simulate(jaxrail.example(no).params, jaxrail.example(no).start, rtol=1e-9, atol=1e-10).summary
-    for name in ("muzzle_velocity", "exit_time", "peak_current"):
-        np.testing.assert_allclose(float(getattr(out, name)), ref[name], rtol=1e-3)
+    ref = model_numpy.solve_scipy(model_numpy.example_params(no), rtol=1e-11, atol=1e-12, dense_points=7)
+    assert ref["status"] == "muzzle"
+    ex = jaxrail.example(no)
+    out = jaxrail.simulate(ex.params, ex.start, rtol=jnp.asarray(1e-11), atol=jnp.asarray(1e-15), n_save=20001).summary
+    assert int(out.result) == jaxrail.ResultCode.MUZZLE
+    tolerances = {
+        "muzzle_velocity": 1e-7,
+        "exit_time": 1e-7,
+        "peak_current": 1e-7,
+        "wear_right": 1e-6,
+        "wear_left": 1e-6,
+        "x_exit": 1e-6,
+        "theta_exit": 1e-6,
+        "max_abs_theta": 1e-6,
+        "max_abs_x": 1e-5,
+        "lean_mean": 1e-5,
+    }
+    errors = {name: abs(float(getattr(out, name)) - ref[name]) / abs(ref[name]) for name in tolerances}
+    assert all(errors[name] <= tolerances[name] for name in tolerances), str(errors)
+    assert ref["wear_right"] > 1e-6 and ref["wear_left"] > 1e-6  # the wear is on and large enough to compare
+    side = 0 if abs(ref["lean_mean"]) < 1e-6 else int(np.sign(ref["lean_mean"]))  # M11, 1 um threshold
+    assert int(out.lean_side) == side
 
 
 def test_leaning_side_is_the_distance_weighted_mean_front_position(no04):
