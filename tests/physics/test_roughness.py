@@ -228,3 +228,36 @@ def test_roughness_keys_can_be_varied_but_not_its_switches():
     np.testing.assert_array_equal(np.asarray(params.roughness.rms), inputs["roughness.rms"])
     np.testing.assert_array_equal(np.asarray(params.roughness.coef), inputs["roughness.coef"])
     assert params.roughness.coef.shape == (4, 4, 16)
+
+
+@pytest.mark.parametrize("coherence", [0.0, 0.6])
+def test_plotted_rail_profiles_are_the_model_md_formula_of_the_launchs_draws(coherence):
+    """What `simulate --plot` draws (io.figures.rail_profile_grid) is M8's
+    profile of the drawn (jitter, coef) of (roughness.seed, roughness.launch),
+    recomputed here with NumPy from docs/model.md's formulas, on top of the
+    taper; and the same draws as an ensemble of that seed gives that launch."""
+    from jaxrail.io.figures import rail_profile_grid
+
+    over = [*ROUGH, "roughness.seed=5", "roughness.launch=3", f"roughness.coherence={coherence}", "taper.Delta_d=1e-4"]
+    sc = load_scenario(example=4, overrides=over)
+    r = sc.params.roughness
+    jitter, coef = R.draw_modes(5, [3], 16)
+    np.testing.assert_array_equal(np.asarray(r.jitter), jitter[0])
+    np.testing.assert_array_equal(np.asarray(r.coef), coef[0])
+    Y, g_R, g_L = rail_profile_grid(sc.params, n=801)
+    # docs/model.md M8: log bins of [2 pi / lambda_max, 2 pi / lambda_min], exponential S(k)
+    n, sigma, ell = 16, 20e-6, 0.1
+    edges = np.geomspace(2 * np.pi / 3.0, 2 * np.pi / 0.02, n + 1)
+    k = edges[:-1] + jitter[0] * np.diff(edges)
+    w2 = np.diff(edges) / (1 + (k * ell) ** 2)
+    w = np.sqrt(w2 / w2.sum())
+    a1, b1, a2, b2 = coef[0]
+    phase = np.outer(Y, k)
+    h1 = sigma * (np.cos(phase) @ (w * a1) + np.sin(phase) @ (w * b1))
+    h2 = sigma * (np.cos(phase) @ (w * a2) + np.sin(phase) @ (w * b2))
+    alpha = (np.sqrt(1 + coherence) + np.sqrt(1 - coherence)) / 2
+    beta = (np.sqrt(1 + coherence) - np.sqrt(1 - coherence)) / 2
+    taper = 1e-4 * Y / 3.0
+    np.testing.assert_allclose(g_R, taper + alpha * h1 + beta * h2, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(g_L, taper + alpha * h2 + beta * h1, rtol=0, atol=1e-12)
+    assert 5e-6 < np.std(g_R - taper) < 60e-6  # a profile of 20 um RMS, not a flat line
