@@ -135,3 +135,17 @@ def test_cli_bad_input_is_one_line_exit_2(args, words, capsys):
     assert main(["sensitivity", *args, "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert words in err and err.count("\n") == 1
+
+
+def test_cli_refuses_an_existing_out_before_computing(tmp_path, capsys):
+    """The output checks of every command (jaxrail.io.files.check_output):
+    an existing --out needs --force, refused in one line, exit 2."""
+    from jaxrail.cli.main import main
+
+    existing = tmp_path / "sens.nc"
+    existing.write_text("keep")
+    args = ["sensitivity", "--example", "4", "--n", "4", "--vary", "friction.mu_d=uniform(0.04,0.06)"]
+    assert main([*args, "--out", str(existing), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "exists; pass --force to replace it" in err and err.count("\n") == 1
+    assert existing.read_text() == "keep"
