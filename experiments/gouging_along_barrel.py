@@ -423,7 +423,8 @@ def main(argv=None) -> int:
                 }  # fmt: skip
                 for s in summarize_sweep(ens.dataset)
             ]
-            print(f"{key}: {time.perf_counter() - t0:.0f} s", flush=True)
+            results[f"{key}_wall_s"] = time.perf_counter() - t0  # 0 where resumed from a finished file
+            print(f"{key}: {results[f'{key}_wall_s']:.0f} s", flush=True)
             save()
         results["y_at_v_g"] = float(np.nanmedian(datasets["rough"]["gouge_y_at_v_g"].values))
         barrel_figure(results, datasets, args.figures / "gouging_along_barrel.png", L_b)
@@ -437,7 +438,8 @@ def main(argv=None) -> int:
         thresholds = json.loads(ens.dataset.attrs["gouging_thresholds_json"])
         results["hump_mechanism"] = hump_mechanism(ens.dataset, thresholds)
         results["thresholds"] = thresholds
-        print(f"hump: {time.perf_counter() - t0:.0f} s", flush=True)
+        results["hump_wall_s"] = time.perf_counter() - t0
+        print(f"hump: {results['hump_wall_s']:.0f} s", flush=True)
         save()
         if "mechanism" not in args.skip:
             t0 = time.perf_counter()
