@@ -22,10 +22,16 @@ def test_forward_mode_matches_finite_differences_on_a_smooth_launch():
     """From the centred start and without wear both front contacts stay
     closed on the taper (no contact opens, nothing switches): the launch is
     smooth in the design, and the forward-mode derivative of the ensemble's
-    mean muzzle velocity is its central difference to 1e-3."""
+    mean muzzle velocity is its central difference to 1e-3.
+
+    The steps: the adaptive solver makes v a function with noise of about
+    1e-4 m/s at rtol 1e-9 (central differences in the shape scatter by 0.05
+    m/s per unit at steps of 3e-4 to 3e-3, i.e. that noise over 2h), so the
+    shape's step is 0.03 (noise ~2e-3 m/s per unit, 2e-4 of the derivative;
+    at 0.01 the noise alone is ~1e-3); Delta_d's 1e-5 m is 2% of its value."""
     sc = load_scenario(example=1, overrides=[*SMOOTH, "solver.rtol=1e-9", "solver.atol=1e-12"])
     problem = TaperProblem(sc, 2, seed=0, default_starts=False, objective="lean", lanes=8)
-    check = gradient_check(problem, np.array([0.5e-3, 0.2]), steps=(1e-5, 1e-2))
+    check = gradient_check(problem, np.array([0.5e-3, 0.2]), steps=(1e-5, 3e-2))
     v = check["muzzle_velocity"]
     assert v["forward_mode"]["Delta_d"] < 0 and v["forward_mode"]["shape"] != 0  # a taper costs speed
     assert v["relative_error"]["Delta_d"] < 1e-3 and v["relative_error"]["shape"] < 1e-3, v
@@ -108,3 +114,21 @@ def test_cli_bad_input_is_one_line_exit_2(args, words, capsys):
     assert code == 2
     err = capsys.readouterr().err
     assert words in err and err.count("\n") == 1
+
+
+def test_cli_refuses_bad_destinations_before_computing(tmp_path, capsys):
+    """An existing --out without --force and a --plot format matplotlib
+    cannot write: one line, exit 2, nothing computed (jaxrail.io.files)."""
+    from jaxrail.cli.main import main
+
+    existing = tmp_path / "design.nc"
+    existing.write_text("keep")
+    for extra, words in (
+        (["--out", str(existing)], "exists; pass --force to replace it"),
+        (["--plot", str(tmp_path / "p.nope")], "matplotlib cannot write the format"),
+        (["--start", "0.003,0"], "--start 0.003,0"),
+    ):
+        assert main(["taper", "--example", "4", "--n", "2", "--no-progress", *extra]) == 2
+        err = capsys.readouterr().err
+        assert words in err and err.count("\n") == 1, err
+    assert existing.read_text() == "keep"
