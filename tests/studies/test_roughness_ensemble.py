@@ -39,6 +39,10 @@ def test_file_holds_each_launchs_draws_and_chunks_change_nothing(reference, scen
     assert ds["in_roughness_jitter"].shape == (8, 8)
     coef = ds["in_roughness_coef"].values
     assert len({c.tobytes() for c in coef}) == 8  # a profile of its own per launch
+    from jaxrail.studies.dataset import cf_problems
+
+    assert cf_problems(ds) == []  # the draws carry units like every variable (issue 14's metadata)
+    assert ds["in_roughness_coef"].attrs["units"] == "1" and "M8" in ds["in_roughness_coef"].attrs["long_name"]
     other = run_ensemble(scenario, 8, seed=4, **{**OPTS, "chunk": 3}).dataset
     for k in ds.data_vars:
         np.testing.assert_array_equal(other[k].values, ds[k].values, err_msg=k)
