@@ -21,7 +21,7 @@ import argparse
 import os
 import sys
 
-from jaxrail.cli import basin, config, ensemble, examples, fit, simulate, synth
+from jaxrail.cli import basin, config, ensemble, examples, fit, sensitivity, simulate, synth, taper
 from jaxrail.cli._common import (
     EXIT_BAD_INPUT,
     EXIT_INTERNAL,
@@ -40,6 +40,8 @@ COMMANDS = {
     "basin": basin,
     "fit": fit,
     "synth": synth,
+    "sensitivity": sensitivity,
+    "taper": taper,
 }
 
 MAX_MESSAGE = 2000  # characters of an error line, whatever the error says

@@ -49,6 +49,9 @@ class SolverOptions:
     n_save: int = _option(2001, "-", "int_pos", (2, INT32_MAX))
 
 
+# The static keys of [roughness] (switches and the choice of its draws)
+ROUGHNESS_STATIC = ("rails", "psd", "modes", "seed", "launch", "per_launch")
+
 # Each section of a scenario file and the class whose fields declare its keys
 SECTIONS: dict[str, type] = {f.name: f.default_factory for f in dataclasses.fields(P.Params)}
 SECTIONS.update(start=P.Start, solver=SolverOptions)
@@ -62,7 +65,7 @@ def _declared(cls) -> dict[str, dataclasses.Field]:
 
 # (unit, rule) per key of every section, derived from the fields' declarations
 # (`jaxrail.physics.params`): rules pos (> 0), nonneg (>= 0), real (finite),
-# frac (0..1), times (>= 0, non-decreasing list), bool, int_pos, or a tuple of
+# frac (0..1), times (>= 0, non-decreasing list), bool, int_pos, int_nonneg, or a tuple of
 # allowed strings. Circuit keys other than t_trigger take a scalar or a list of K.
 SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
     section: {key: (f.metadata["unit"], f.metadata["rule"]) for key, f in _declared(cls).items()}
@@ -137,14 +140,15 @@ def _check(section: str, key: str, value, factor: float, given: str | None = Non
         if not isinstance(value, str) or value not in rule:
             raise ConfigError(f"{name} must be one of {', '.join(rule)}, got {excerpt(value)}")
         return value
-    if rule == "int_pos":
+    if rule in ("int_pos", "int_nonneg"):
         lo, hi = bounds
         if isinstance(value, float) and value.is_integer():  # 1e4 or a swept 100.0: an integer written as a float
             if not lo <= value <= hi:
                 raise ConfigError(f"{name} must be an integer in [{lo}, {hi}], got {value:g}")
             value = int(value)
-        if not (isinstance(value, int) and not isinstance(value, bool)) or value <= 0:
-            raise ConfigError(f"{name} must be a positive integer, got {excerpt(value)}")
+        kind = "positive" if rule == "int_pos" else "non-negative"
+        if not (isinstance(value, int) and not isinstance(value, bool)) or value < (rule == "int_pos"):
+            raise ConfigError(f"{name} must be a {kind} integer, got {excerpt(value)}")
         if not lo <= value <= hi:
             raise ConfigError(f"{name} must be an integer in [{lo}, {hi}], got {excerpt(value)}")
         return value
@@ -225,6 +229,7 @@ CROSS_KEYS = frozenset(
         "friction.mu_s", "friction.mu_d", "armature.eps", "armature.a", "armature.m", "launcher.d0",
         "taper.Delta_d", "contact.Delta_f", "contact.Delta_r", "contact.k_f", "contact.k_r", "hump.A_h",
         "circuit.C", "circuit.U0", "start.x0", "start.theta0", "start.v_x0", "start.omega0",
+        "roughness.rms", "roughness.wavelength_min", "roughness.wavelength_max",
     }
 )  # fmt: skip
 
@@ -280,6 +285,21 @@ def cross_check(get, n: int) -> tuple[int, str] | None:
                 f"{section}.{key} ({at(v, j):g} m) must be smaller than launcher.d0 ({at(d0, j):g} m) "
                 f"in magnitude: {what}"
             )
+    # the random irregularity (M8): a band of positive width, and profiles whose
+    # six-sigma excursion stays inside the bore (a Gaussian profile of 3 m
+    # crosses about 4 sigma; 6 sigma leaves the contacts room)
+    lam_min, lam_max = get("roughness", "wavelength_min"), get("roughness", "wavelength_max")
+    if (j := first(lam_min >= lam_max)) is not None:
+        return j, (
+            f"roughness.wavelength_min ({at(lam_min, j):g} m) must be smaller than roughness.wavelength_max "
+            f"({at(lam_max, j):g} m)"
+        )
+    rms = get("roughness", "rms")
+    if (j := first(6.0 * rms >= d0)) is not None:
+        return j, (
+            f"roughness.rms ({at(rms, j):g} m) must be below launcher.d0 / 6 ({at(d0, j) / 6:g} m): "
+            "the profile's excursions would close the bore"
+        )
     # the start inside the bore: the mass centre and the front and rear contact
     # points (x - eta sin theta, M4) within the rails' half spacing d0
     x0, theta0 = get("start", "x0"), get("start", "theta0")
@@ -391,6 +411,7 @@ class Scenario:
             rail=build(P.Rail, "rail"),
             taper=build(P.Taper, "taper"),
             hump=build(P.Hump, "hump", rails=c["hump"]["rails"]),
+            roughness=build(P.Roughness, "roughness", **{k: c["roughness"][k] for k in ROUGHNESS_STATIC}),
         )
 
     @property

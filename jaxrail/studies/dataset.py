@@ -116,16 +116,22 @@ def ensemble_dataset(spec: EnsembleSpec, n: int, inputs: dict, outputs: dict, sp
     from jaxrail.scenario.config import SCHEMA
 
     data = {}
+    from jaxrail.studies.sampling import ROUGHNESS_DRAWS
+
     for name, values in inputs.items():
         section, key = name.split(".")
         varied = any(d.name == name for d in spec.distributions)
-        unit = SCHEMA[section][key][0]
+        unit = SCHEMA[section][key][0] if key in SCHEMA[section] else "1"  # the roughness draws (M8)
+        if name in ROUGHNESS_DRAWS:
+            what = "the rail profile's draws from (seed, launch), docs/model.md M8"
+        else:
+            what = "drawn" if varied else "the scenario value"
         data[input_variable(name)] = (
-            "launch",
+            ("launch", *ROUGHNESS_DRAWS.get(name, ())),
             values,
             {
                 "units": "1" if unit == "-" else unit,
-                "long_name": f"input {name} of the launch ({'drawn' if varied else 'the scenario value'})",
+                "long_name": f"input {name} of the launch ({what})",
                 "key": name,
                 "varied": int(varied),
             },
