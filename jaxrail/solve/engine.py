@@ -25,7 +25,7 @@ per iteration, with diffrax's own pieces:
   launch solved alone can part from it at round-off, within solver error);
 - the muzzle y = L_b (M6) located inside the final step on the solver's dense
   interpolant by the Newton root find `simulate` uses;
-- by default (fused=True) the vector field and the per-step running
+- on the CPU backend, by default, the vector field and the per-step running
   quantities below evaluated by compiled lane kernels (`jaxrail._accel.kernels`:
   their jaxprs written out as one C++ loop over the lanes, an XLA FFI call),
   1.4x the throughput of XLA's own evaluation, which XLA-CPU splits into
@@ -598,7 +598,13 @@ def _n_devices(devices: int | None, n: int) -> int:
     return max(1, min(d, n))
 
 
-@eqx.filter_jit
+def kernels_by_default() -> bool:
+    """Whether `run_batch(fused=None)` uses the compiled lane kernels: only on
+    JAX's CPU backend, for which they are built (an XLA FFI call for the host);
+    on a GPU or another accelerator the engine runs on XLA's evaluation."""
+    return jax.default_backend() == "cpu"
+
+
 def run_batch(
     params: Params,
     starts: Start,
@@ -611,7 +617,7 @@ def run_batch(
     lanes: int = DEFAULT_LANES,
     thresholds: gouging.Thresholds | None = None,
     devices: int | None = None,
-    fused: bool = True,
+    fused: bool | None = None,
 ) -> BatchResult:
     """Per-launch results of a batch of launches (leading axis n on every leaf).
 
@@ -625,11 +631,32 @@ def run_batch(
     fused: the vector field and the per-step running quantities as
     compiled kernels (`jaxrail._accel.kernels`, 1.4x the throughput,
     docs/performance.md), else XLA's evaluation; the two agree to
-    round-off, so a launch's results agree within solver error. Returns a
+    round-off, so a launch's results agree within solver error; None (the
+    default): the kernels on JAX's CPU backend only (`kernels_by_default`),
+    XLA's evaluation on a GPU. Returns a
     BatchResult. A launch that fails is flagged by its summary.result (a
     `ResultCode`) and does not affect the others; no result depends on
     lanes, devices or how a study is cut into batches.
     """
+    fused = kernels_by_default() if fused is None else bool(fused)
+    return _run_batch(
+        params,
+        starts,
+        solver=solver,
+        rtol=rtol,
+        atol=atol,
+        t_max=t_max,
+        max_steps=max_steps,
+        lanes=lanes,
+        thresholds=thresholds,
+        devices=devices,
+        fused=fused,
+    )
+
+
+@eqx.filter_jit
+def _run_batch(params, starts, *, solver, rtol, atol, t_max, max_steps, lanes, thresholds, devices, fused: bool):
+    """`run_batch` with `fused` resolved (traced and compiled once per shape and options)."""
     n = jax.tree_util.tree_leaves(starts)[0].shape[0]
     thresholds = gouging.Thresholds() if thresholds is None else thresholds
     d = _n_devices(devices, n)

@@ -241,6 +241,29 @@ def test_failing_launches_flagged_others_complete(runs, references):
     assert int(res.num_steps[NAN_LAUNCH]) <= 1
 
 
+def test_kernels_only_on_the_cpu_backend(monkeypatch):
+    """fused=None (the default) means the compiled lane kernels on JAX's CPU
+    backend only: they are a CPU FFI call, and on a GPU the engine runs on
+    XLA's evaluation (docs/performance.md)."""
+    assert jax.default_backend() == "cpu" and engine.kernels_by_default()
+    for backend in ("gpu", "cuda", "rocm", "tpu"):
+        monkeypatch.setattr(jax, "default_backend", lambda b=backend: b)
+        assert not engine.kernels_by_default(), backend
+
+
+def test_default_evaluation_follows_the_backend(batch, runs, monkeypatch):
+    """The default run is the kernels' run on CPU (the fixture's lanes8 run
+    passes no `fused`) and XLA's run where the backend has no kernels."""
+    params, starts = batch
+    monkeypatch.setattr(engine, "kernels_by_default", lambda: False)
+    elsewhere = engine.run_batch(params, starts, lanes=8, devices=1)
+    for key, value in as_numpy(elsewhere).items():
+        np.testing.assert_array_equal(value, as_numpy(runs["xla"])[key], err_msg=key)
+    explicit = engine.run_batch(params, starts, lanes=8, devices=1, fused=True)
+    for key, value in as_numpy(explicit).items():
+        np.testing.assert_array_equal(value, as_numpy(runs["lanes8"])[key], err_msg=key)
+
+
 def test_max_steps_flags_each_launch(batch):
     params, starts = batch
     res = engine.run_batch(params, starts, lanes=8, devices=1, max_steps=120).summary
