@@ -64,6 +64,7 @@ from jaxrail.physics import gouging
 from jaxrail.physics.dynamics import vector_field
 from jaxrail.physics.params import Params, Start
 from jaxrail.physics.state import index, initial_state
+from jaxrail.solve import step_control
 from jaxrail.solve.launch import muzzle_event
 from jaxrail.solve.results import ResultCode, Summary
 from jaxrail.solve.step_control import step_controller
@@ -71,6 +72,7 @@ from jaxrail.solve.step_control import step_controller
 DEFAULT_LANES = 128  # launches advanced together; see docs/performance.md
 GROUP = 4  # lanes that may exit or be refilled in one iteration (more wait one step)
 LANE_ALIGN = 8  # lanes come in whole blocks of this many
+NEWTON_QUINTIC = 3  # Newton steps from an extremum of the cubic Hermite to one of the quintic
 DIFFEQSOLVE_DT0 = 0.01  # [s] the first step diffeqsolve tries with dt0=None and a PIDController
 
 
@@ -151,9 +153,11 @@ def _rms_norm(x):
     return jnp.sqrt(total / x.shape[0])
 
 
-def _controller(rtol, atol, params: Params):
-    """`simulate.step_controller` with an error norm of fixed summation order."""
-    return step_controller(rtol, atol, params, norm=_rms_norm)
+def _controller(rtol, atol, params: Params, switch_times=None):
+    """`simulate.step_controller` with an error norm of fixed summation order
+    (switch_times: `step_control.switch_times` of the step, computed for all
+    lanes at once)."""
+    return step_controller(rtol, atol, params, norm=_rms_norm, switch_times=switch_times)
 
 
 class Lane(eqx.Module):
@@ -229,10 +233,11 @@ def _clip_to_end(tprev, tnext, t1, t1_clip_floor, keep_step):
     return jnp.where(clip, tclip, tnext)
 
 
-def _adapt(tprev, tnext, z0, z1, y_error, params, controller_state, *, rtol, atol, t_max, t1_clip_floor, order):
-    """One lane's step-size decision, as diffeqsolve's loop makes it."""
+def _adapt(tprev, tnext, z0, z1, y_error, params, controller_state, times, *, rtol, atol, t_max, t1_clip_floor, order):
+    """One lane's step-size decision, as diffeqsolve's loop makes it (times:
+    the step's `step_control.switch_times`)."""
     y_error = jnp.where(jnp.isnan(y_error), jnp.inf, y_error)
-    controller = _controller(rtol, atol, params)
+    controller = _controller(rtol, atol, params, times)
     keep, tprev1, tnext1, made_jump, controller_state, result = controller.adapt_step_size(
         tprev, tnext, z0, z1, params, y_error, order, controller_state
     )
@@ -289,14 +294,33 @@ def _exit_point(solver, params: Params, crossed, t0, t1, y0, y1, k):
     return t_exit, z_exit, vector_field(t_exit, z_exit, params), found
 
 
-def _hermite_extrema(q0, q1, m0, m1, h):
+def _hermite_extrema(q0, q1, m0, m1, h, c0=None, c1=None):
     """Max and min over [0, h] of the cubic Hermite interpolant of values q0,
-    q1 and rates m0, m1 at the ends of a step of length h."""
+    q1 and rates m0, m1 at the ends of a step of length h; with the second
+    derivatives c0, c1 at the ends too, of the quintic Hermite interpolant
+    (each extremum of the cubic refined by Newton steps on the quintic:
+    for an oscillation the cubic's error, ~(omega h)^4 / 384 of its
+    amplitude, is 2e-5 at the steps of a contact oscillation, docs/performance.md)."""
     a, b, d = h * m0, h * m1, q1 - q0
     c2, c3 = 3.0 * d - 2.0 * a - b, a + b - 2.0 * d  # p(s) = q0 + a s + c2 s^2 + c3 s^3
 
     def p(s):
         return q0 + s * (a + s * (c2 + s * c3))
+
+    if c0 is not None:
+        # p5(s) = q0 + a s + e s^2 / 2 + k3 s^3 + k4 s^4 + k5 s^5 with p5''(0) = e, p5''(1) = f
+        e, f = h * h * c0, h * h * c1
+        D, E, F = d - a - 0.5 * e, b - a - e, f - e
+        k3, k4, k5 = 10.0 * D - 4.0 * E + 0.5 * F, -15.0 * D + 7.0 * E - F, 6.0 * D - 3.0 * E + 0.5 * F
+
+        def p(s):  # noqa: F811
+            return q0 + s * (a + s * (0.5 * e + s * (k3 + s * (k4 + s * k5))))
+
+        def dp(s):
+            return a + s * (e + s * (3.0 * k3 + s * (4.0 * k4 + s * 5.0 * k5)))
+
+        def ddp(s):
+            return e + s * (6.0 * k3 + s * (12.0 * k4 + s * 20.0 * k5))
 
     # p'(s) = a + 2 c2 s + 3 c3 s^2 = 0, roots by the stable quadratic formula
     A, B, C = 3.0 * c3, 2.0 * c2, a
@@ -309,7 +333,10 @@ def _hermite_extrema(q0, q1, m0, m1, h):
     vals = [q0, q1]
     for r, exists in ((r1, True), (r2, qq != 0.0)):
         inside = exists & (disc >= 0.0) & (r > 0.0) & (r < 1.0)
-        vals.append(jnp.where(inside, p(jnp.clip(r, 0.0, 1.0)), q0))
+        s_ = jnp.clip(r, 0.0, 1.0)
+        for _ in range(NEWTON_QUINTIC if c0 is not None else 0):
+            s_ = jnp.clip(s_ - dp(s_) / safe(ddp(s_)), 0.0, 1.0)
+        vals.append(jnp.where(inside, p(s_), q0))
     vals = jnp.stack(vals)
     return jnp.max(vals), jnp.min(vals)
 
@@ -324,12 +351,15 @@ def _running(keep, tprev, tnext, z, k0, t_pt, z_pt, dz_pt, maxima, monitor, para
     m0_z = k0 / (tnext - tprev)
     h = t_pt - tprev
 
-    def extrema(take):
-        return _hermite_extrema(take(z), take(z_pt), take(m0_z), take(dz_pt), h)
+    def extrema(take, take_rate=None):
+        if take_rate is None:
+            return _hermite_extrema(take(z), take(z_pt), take(m0_z), take(dz_pt), h)
+        # a position whose rate is a state: its second derivative at both ends too
+        return _hermite_extrema(take(z), take(z_pt), take(m0_z), take(dz_pt), h, take_rate(m0_z), take_rate(dz_pt))
 
     i_hi, _ = extrema(lambda v: jnp.sum(v[k : 2 * k]))
-    x_hi, x_lo = extrema(lambda v: v[index(k, "x")])
-    th_hi, th_lo = extrema(lambda v: v[index(k, "theta")])
+    x_hi, x_lo = extrema(lambda v: v[index(k, "x")], lambda v: v[index(k, "v_x")])
+    th_hi, th_lo = extrema(lambda v: v[index(k, "theta")], lambda v: v[index(k, "omega")])
     new_maxima = (i_hi, jnp.maximum(x_hi, -x_lo), jnp.maximum(th_hi, -th_lo))
     new_monitor = gouging.monitor_update(monitor, t_pt, z_pt, dz_pt, params, thresholds)
     maxima = tuple(jnp.where(keep, jnp.maximum(new, old), old) for new, old in zip(new_maxima, maxima, strict=True))
@@ -437,6 +467,7 @@ def _solve(
     )
     exit_point = _per_lane(lambda *a: _exit_point(solver, *a))
     running = _lanewise(_running, fused)
+    switch_times = _lanewise(step_control.switch_times, fused)
     lanes_thresholds = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (*jnp.shape(x), n_lanes)), thresholds)
     summarise = jax.vmap(_summarise, in_axes=-1)  # results come out lanes first, a row each
 
@@ -452,8 +483,10 @@ def _solve(
             (lane.first_step, lane.fsal) if fsal_solver else None,
             lane.made_jump,
         )
+        # the predicted contact switches (M4, M5) from either end of the step, for the controller
+        times = switch_times(lane.tprev, lane.tnext, lane.z, z1, params_)
         keep, tprev, tnext, made_jump, controller_state, ok, crossed = adapt(
-            lane.tprev, lane.tnext, lane.z, z1, y_error, params_, lane.controller_state
+            lane.tprev, lane.tnext, lane.z, z1, y_error, params_, lane.controller_state, times
         )
         ok = ok & (solver_result == diffrax.RESULTS.successful)
         crossed = crossed & (lane.slot < n)  # idle lanes neither exit nor take an exit slot

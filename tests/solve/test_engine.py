@@ -321,6 +321,29 @@ def test_hermite_extrema_exact_for_cubics(coeffs):
     assert float(lo) == pytest.approx(q(s).min(), abs=1e-12)
 
 
+@pytest.mark.parametrize(
+    "coeffs",
+    [
+        (0.0, 0.3, -0.9, 0.2, 0.5, -0.3),  # interior maximum, quintic terms
+        (0.1, -0.4, 0.9, -0.7, 0.0, 0.0),  # a cubic: two interior extrema
+        (0.0, 1.0, 0.0, 0.0, 0.0, 0.0),  # monotone line
+    ],
+)
+def test_quintic_extrema_of_quintics(coeffs):
+    """With the second derivatives at the ends (a position whose rate is a
+    state: x and v_x, theta and omega), the extrema are those of the quintic
+    Hermite interpolant, which is exact for a quintic (to the Newton steps'
+    residual: 1e-10 of the scale here)."""
+    h = 2.5e-6
+    c = np.asarray(coeffs)
+    q = np.polynomial.Polynomial(c)
+    dq, ddq = q.deriv(), q.deriv(2)
+    hi, lo = engine._hermite_extrema(q(0.0), q(1.0), dq(0.0) / h, dq(1.0) / h, h, ddq(0.0) / h**2, ddq(1.0) / h**2)
+    s = np.linspace(0.0, 1.0, 200001)
+    assert float(hi) == pytest.approx(q(s).max(), abs=1e-10)
+    assert float(lo) == pytest.approx(q(s).min(), abs=1e-10)
+
+
 def test_result_is_json_ready(runs):
     """Per-launch summaries convert as simulate's do (the CLI's --json)."""
     d = take(runs["lanes8"].summary, 0).to_dict()

@@ -76,6 +76,63 @@ def test_a_step_ends_at_every_crowbar(no04):
         assert ts[j] - hi <= 5e-3 * (ts[j] - ts[j - 1]), (m, ts[j - 1], hi, ts[j])
 
 
+def test_a_step_ends_at_every_contact_switch(no04):
+    """ContactSteps (M4, M5): every opening or closing of a contact and the
+    break-away falls within 0.5% of an end of an accepted step (the step
+    ends just past the predicted switch), not inside one; and with the
+    kinks on step boundaries fewer than 12% of the steps are rejected
+    (27% with the contact kinks inside steps, docs/performance.md). The
+    crossings are found on the dense interpolant by bisection."""
+    import diffrax
+
+    from jaxrail.solve.launch import solve_launch
+    from jaxrail.solve.step_control import switch_functions
+
+    p = no04.params
+    start = Start(x0=1e-4, theta0=0.1 * DEG)
+    sol = solve_launch(p, start, saveat=diffrax.SaveAt(steps=True, dense=True))
+    ts = np.asarray(sol.ts)
+    ts = np.concatenate([[0.0], ts[np.isfinite(ts)]])
+    switches = jax.jit(jax.vmap(lambda t: switch_functions(sol.evaluate(t), p)))
+    c = np.asarray(switches(jnp.asarray(ts)))
+    flips = np.argwhere(np.sign(c[1:]) != np.sign(c[:-1]))
+    assert len(flips) >= 20  # the balloting: tens of contact switches per launch
+    assert 4 in flips[:, 1]  # and the break-away
+    for i, j in flips:
+        lo, hi = ts[i], ts[i + 1]
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            same = np.sign(float(switches(jnp.asarray([mid]))[0, j])) == np.sign(c[i, j])
+            lo, hi = (mid, hi) if same else (lo, mid)
+        h = ts[i + 1] - ts[i]
+        assert min(hi - ts[i], ts[i + 1] - hi) <= 5e-3 * h, (j, ts[i], hi, ts[i + 1])
+    assert int(sol.stats["num_rejected_steps"]) < 0.12 * int(sol.stats["num_steps"])
+
+
+def test_switch_times_follow_the_switch_functions(no04):
+    """switch_times predicts when a contact force before its clamp reaches 0:
+    for an armature that moves laterally at a constant speed and axially at
+    another (every switch function then linear in time), the prediction is
+    the exact first root, from either end of the step just tried."""
+    from jaxrail.physics.state import index, initial_state
+    from jaxrail.solve.step_control import switch_functions, switch_times
+
+    p = no04.params
+    k = p.circuit.n_modules
+    v_x, v_y, h = -2.0, 100.0, 1e-6  # m/s, m/s, s: contact 1 opens, contact 2 closes
+    za = initial_state(p, Start(x0=1e-5, v_x0=v_x)).at[index(k, "y")].set(0.5).at[index(k, "v_y")].set(v_y)
+    zb = za.at[index(k, "x")].add(v_x * h).at[index(k, "y")].add(v_y * h)
+    ca, cb = np.asarray(switch_functions(za, p)), np.asarray(switch_functions(zb, p))
+    assert ca[0] > 0.0 > ca[1]  # pressed on contact 1, clear of contact 2
+    slope = (cb - ca) / h  # 0 for the break-away margin (1 while the armature moves)
+    moving = slope != 0.0
+    roots = lambda c: np.min(-c[moving] / slope[moving], where=-c[moving] / slope[moving] > 0.0, initial=np.inf)  # noqa: E731
+    kept, rejected = (float(t) for t in switch_times(0.0, h, za, zb, p))
+    assert kept == pytest.approx(roots(cb), rel=1e-6)
+    assert rejected == pytest.approx(roots(ca), rel=1e-6)
+    assert kept == pytest.approx(rejected - h, rel=1e-6)
+
+
 def test_vmap_over_starts_equals_a_loop(no04):
     """jax.vmap of simulate over starts = a Python loop of single launches, to
     solver accuracy. (XLA compiles the batched program with other round-off,
