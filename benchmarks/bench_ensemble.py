@@ -1,38 +1,45 @@
-"""Ensemble throughput of jaxrail against the baselines a user would pick (issue 6).
+"""Ensemble throughput of jaxrail against the baselines a user would pick (issues 6, 15).
 
     python -m benchmarks.bench_ensemble [--n 1024] [--sizes 100,1000,10000] [--full]
-        [--devices 2] [--lanes 128] [--naive-n 128] [--scipy-n 8] [--no-cli]
-        [--json benchmarks/results/bench_ensemble.json]
+        [--devices N] [--lanes 128] [--naive-n 128] [--scipy-n 8] [--rounds 3]
+        [--no-cli] [--no-gradients] [--json benchmarks/results/bench_ensemble.json]
 
-Reference ensemble (issue 6): No.04 physics (docs/model.md M9/M10, wear on),
+About 5 minutes on 2 idle cores with the defaults (10 under load). Reference
+ensemble (issue 6): No.04 physics (docs/model.md M9/M10, wear on),
 x0 ~ N(0, 0.1 mm), theta0 ~ N(0, 0.1 deg), to the muzzle with the gouging
-monitor on, rtol 1e-6, atol 1e-9, float64, both cores. Side by side in one
-run, each warmed up first with compile (or cache load) timed apart:
+monitor on, rtol 1e-6, atol 1e-9, float64, all usable cores. Side by side in
+one run, each warmed up first with compile (or cache load) timed apart:
 
   (a) jaxrail's engine, `engine.run_batch`, the batch shared by the local
-      devices (two CPU devices = both cores), and (a') the same with XLA's
-      evaluation of the vector field and monitor instead of the compiled
-      lane kernels (`fused=False`, jaxrail._accel.kernels);
+      devices (one CPU device per usable core, `jaxrail.use_cpu_cores()`),
+      and (a') the same with XLA's evaluation of the vector field and monitor
+      instead of the compiled lane kernels (`fused=False`, jaxrail._accel.kernels);
   (b) the naive jit(vmap(diffeqsolve)) (`simulate.solve_launch` vmapped), one
       device, as the obvious code runs;
   (c) scipy solve_ivp (RK45) with the NumPy right-hand side of
       benchmarks/baselines/model_numpy.py, one process per core;
   (d) the Numba scalar Dopri5 of benchmarks/baselines/numba_dopri5.py, prange
-      over both cores, with the crowbar as docs/model.md M2 writes it (what the
+      over all cores, with the crowbar as docs/model.md M2 writes it (what the
       issue measured), and (d') the same with jaxrail's crowbar step control
       (`jaxrail.solve.step_control.CrowbarSteps`), the fair like-for-like baseline.
 
 Reported: launches/s, mean and max solver steps (accepted + rejected),
 per-step cost (wall time x cores / steps, and process CPU time / steps,
 which a shared machine distorts less; cpu/wall shows how many cores a run
-really got), compile time, ratios to Numba;
-the engine's throughput and peak memory against ensemble size (each size in
-a fresh process); the cost of a fit gradient (jax.grad of a current residual
-w.r.t. K_w and lambda through solve_launch) against the forward solve; and
-the headline: the marginal throughput of the `jaxrail ensemble` CLI,
-(4608 - 512) / (time(4608) - time(512)), start-up and compile included in
-both, beside Numba's measured the same way. The machine is shared: the load
-average is printed and every ratio is taken within this run.
+really got), compile time, ratios to Numba; the gradient rows of
+`benchmarks.bench_gradients` (a fit-like loss of one launch and an ensemble
+mean, against their forward solves); the engine's throughput and peak memory
+against ensemble size (each size in a fresh process); and the headline
+(issue 15): the marginal throughput of the CLI as a user types it,
+
+    jaxrail ensemble --example 04 --n N --seed 3 --rtol 1e-6 --atol 1e-9
+
+(no environment variable: all cores by default), (8704 - 512) / (t(8704) -
+t(512)) with start-up and compile (persistent-cache load) in both, beside the
+Numba baselines measured the same way (fresh processes, prange over all
+cores), in `--rounds` alternating rounds; the median ratio counts. The
+machine may be shared: the load average is printed and every ratio is taken
+within this run.
 """
 
 from __future__ import annotations
@@ -198,46 +205,14 @@ def bench_numba(n: int, cores: int, repeat: int, crowbar_steps: bool = False) ->
 
 
 # --------------------------------------------------------------------------
-# gradient cost
+# gradient cost (benchmarks/bench_gradients.py)
 # --------------------------------------------------------------------------
-def bench_gradient(repeat: int) -> dict:
-    """Forward solve with the current at 200 times vs jax.grad of a
-    current-residual loss w.r.t. (K_w, lambda) through solve_launch
-    (reverse mode, diffrax's RecursiveCheckpointAdjoint)."""
-    import diffrax
-    import equinox as eqx
-    import jax
-    import jax.numpy as jnp
+def bench_gradient(repeat: int, ensemble_n: int = 32) -> dict:
+    """The gradient rows: a fit-like loss of one launch (p = 2) and the mean
+    muzzle velocity of an ensemble, against their forward solves."""
+    from benchmarks.bench_gradients import section_ensemble, section_solve
 
-    import jaxrail
-    from jaxrail.solve.launch import solve_launch
-
-    sc = jaxrail.example(4)
-    k = sc.params.circuit.n_modules
-    ts = jnp.linspace(0.0, 3.0e-3, 200)
-
-    def current(theta):
-        p = eqx.tree_at(lambda q: (q.wear.K_w, q.friction.lam), sc.params, (theta[0], theta[1]))
-        sol = solve_launch(p, sc.start, saveat=diffrax.SaveAt(ts=ts))
-        return jnp.sum(sol.ys[:, k : 2 * k], axis=1)
-
-    theta0 = jnp.array([float(sc.params.wear.K_w), float(sc.params.friction.lam)])
-    target = jax.jit(current)(theta0 * 1.1)
-
-    def loss(theta):
-        return 0.5 * jnp.sum(((current(theta) - target) / 1e3) ** 2)
-
-    fwd = jax.jit(loss)
-    grad = jax.jit(jax.grad(loss))
-    out = {}
-    for name, f in (("forward", fwd), ("gradient", grad)):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(theta0))
-        first = time.perf_counter() - t0
-        wall, _, _ = best_of(lambda f=f: jax.block_until_ready(f(theta0)), repeat)
-        out[name] = dict(wall=wall, compile=first - wall)
-    out["ratio"] = out["gradient"]["wall"] / out["forward"]["wall"]
-    return out
+    return dict(solve=section_solve(repeat, quick=True), ensemble=section_ensemble(ensemble_n, repeat))
 
 
 # --------------------------------------------------------------------------
@@ -290,19 +265,37 @@ def _env(devices: int) -> dict:
     return env
 
 
-# --------------------------------------------------------------------------
-# the CLI's marginal throughput (issue 6's measure)
-# --------------------------------------------------------------------------
-def cli_time(n: int, devices: int, cache_dir: str) -> tuple[float, dict]:
-    env = _env(devices)
+def _user_env(cache_dir: str) -> dict:
+    """The environment of a user's shell: no JAX device settings (the CLI
+    uses every usable core by itself), the compilation cache in cache_dir."""
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_NUM_CPU_DEVICES", "JAX_PLATFORMS", "XLA_FLAGS")}
     env["JAXRAIL_CACHE_DIR"] = cache_dir
-    cmd = ["jaxrail", "ensemble", "--example", "4", "--n", str(n), "--seed", "0", "--json", "--no-progress"]
+    return env
+
+
+# --------------------------------------------------------------------------
+# the CLI's marginal throughput as a user types it (issue 15's measure)
+# --------------------------------------------------------------------------
+CLI_SMALL, CLI_LARGE = 512, 8704
+
+
+def cli_command(n: int) -> list[str]:
+    return ["jaxrail", "ensemble", "--example", "04", "--n", str(n), "--seed", "3", "--rtol", "1e-6", "--atol", "1e-9"]
+
+
+def cli_time(n: int, cache_dir: str) -> tuple[float, dict]:
+    """Wall time of the command as typed (a fresh process) and the statistics it printed."""
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, cwd=tempfile.gettempdir(), capture_output=True, text=True, env=env)
+    env = _user_env(cache_dir)
+    proc = subprocess.run(cli_command(n), cwd=tempfile.gettempdir(), capture_output=True, text=True, env=env)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise RuntimeError(proc.stderr[-2000:])
-    return wall, json.loads(proc.stdout)
+    stats = {}
+    for line in proc.stdout.splitlines():
+        key, _, value = line.partition(" ")
+        stats[key] = value.strip()
+    return wall, stats
 
 
 def numba_time(n: int, cores: int, crowbar_steps: bool = False) -> float:
@@ -320,23 +313,45 @@ def numba_time(n: int, cores: int, crowbar_steps: bool = False) -> float:
     return time.perf_counter() - t0
 
 
-def marginal(devices: int, cores: int, small: int = 512, large: int = 4608) -> dict:
+def marginal(cores: int, rounds: int = 3, small: int = CLI_SMALL, large: int = CLI_LARGE) -> dict:
+    """Rounds of (CLI small, CLI large, Numba small, Numba large, Numba' small,
+    Numba' large), each a fresh process; per round the marginal throughputs
+    (large - small) / (t(large) - t(small)) and their ratios; the medians."""
+    per_round = []
     with tempfile.TemporaryDirectory() as cache:
-        cold_small, _ = cli_time(small, devices, cache)  # cold: compiles, fills the cache
-        warm_small, _ = cli_time(small, devices, cache)
-        warm_large, info = cli_time(large, devices, cache)
-    m_cli = (large - small) / (warm_large - warm_small)
-    out = dict(
-        cli_seconds={"cold_512": cold_small, "512": warm_small, "4608": warm_large},
-        cli_marginal=m_cli,
-        cli_mean_steps=info.get("mean_steps"),
+        cold, _ = cli_time(small, cache)  # cold: compiles, fills the persistent cache
+        numba_time(small, cores)  # the Numba cache warm too
+        for j in range(rounds):
+            t_cli = [cli_time(m, cache) for m in (small, large)]
+            t_nb = [numba_time(m, cores) for m in (small, large)]
+            t_nbc = [numba_time(m, cores, crowbar_steps=True) for m in (small, large)]
+            rec = dict(
+                load=os.getloadavg(),
+                cli_seconds=[t for t, _ in t_cli],
+                numba_seconds=t_nb,
+                numba_crowbar_steps_seconds=t_nbc,
+                cli_mean_steps=t_cli[1][1].get("mean_steps"),
+            )
+            for label, ts in (("cli", rec["cli_seconds"]), ("numba", t_nb), ("numba_crowbar_steps", t_nbc)):
+                rec[f"{label}_marginal"] = (large - small) / (ts[1] - ts[0])
+            rec["ratio_to_numba"] = rec["cli_marginal"] / rec["numba_marginal"]
+            rec["ratio_to_numba_crowbar_steps"] = rec["cli_marginal"] / rec["numba_crowbar_steps_marginal"]
+            per_round.append(rec)
+            print(f"  round {j + 1}: CLI {rec['cli_marginal']:.0f}/s, numba {rec['numba_marginal']:.0f}/s, ratio "
+                  f"{rec['ratio_to_numba']:.2f} (load {rec['load'][0]:.2f})", file=sys.stderr, flush=True)  # fmt: skip
+    med = lambda key: float(np.median([r[key] for r in per_round]))  # noqa: E731
+    return dict(
+        command=" ".join(cli_command(0)).replace("--n 0", "--n N"),
+        small=small,
+        large=large,
+        cold_small_s=cold,
+        rounds=per_round,
+        cli_marginal=med("cli_marginal"),
+        numba_marginal=med("numba_marginal"),
+        numba_crowbar_steps_marginal=med("numba_crowbar_steps_marginal"),
+        ratio_to_numba=med("ratio_to_numba"),
+        ratio_to_numba_crowbar_steps=med("ratio_to_numba_crowbar_steps"),
     )
-    for label, crowbar_steps in (("numba", False), ("numba_crowbar_steps", True)):
-        t_small, t_large = numba_time(small, cores, crowbar_steps), numba_time(large, cores, crowbar_steps)
-        out[f"{label}_seconds"] = {"512": t_small, "4608": t_large}
-        out[f"{label}_marginal"] = (large - small) / (t_large - t_small)
-        out[f"ratio_to_{label}"] = m_cli / out[f"{label}_marginal"]
-    return out
 
 
 # --------------------------------------------------------------------------
@@ -361,6 +376,54 @@ def row(name: str, r: dict, ref: dict | None) -> dict:
     return out
 
 
+def print_report(results: dict) -> None:
+    """Every row of the run, side by side."""
+    m = results["machine"]
+    print(f"\nReference ensemble (No.04, rtol 1e-6, atol 1e-9), {m['devices']} cores, load {m['load_before']} "
+          f"before, {results['load_after_table']} after")  # fmt: skip
+    print(f"{'':30s} {'n':>6s} {'launch/s':>9s} {'steps':>7s} {'max':>6s} {'us/step/core':>13s} "
+          f"{'cpu us/step':>11s} {'cpu/wall':>8s} {'compile s':>9s} {'vs numba':>9s}")  # fmt: skip
+    for r in results["table"]:
+        cpu = "-" if r["cpu_us_per_step"] is None else f"{r['cpu_us_per_step']:.2f}"
+        par = "-" if r["cpu_over_wall"] is None else f"{r['cpu_over_wall']:.2f}"
+        print(f"{r['name']:30s} {r['n']:6d} {r['launches_per_s']:9.1f} {r['mean_steps']:7.0f} {r['max_steps']:6.0f} "
+              f"{r['us_per_step_per_core']:13.2f} {cpu:>11s} {par:>8s} {r['compile_s']:9.1f} "
+              f"{r['throughput_vs_numba']:9.2f}")  # fmt: skip
+
+    if "gradient" in results:
+        g = results["gradient"]
+        print(f"\nGradients against their forward solve (one CPU device; load after {results['load_after_gradients']})")
+        print(f"  {'':66s} {'time [s]':>9s} {'x forward':>9s} {'compile [s]':>11s}")
+        for label, sec in (("one launch, fit-like loss", g["solve"]), ("ensemble mean", g["ensemble"])):
+            print(f"  [{label}]")
+            for name, r in sec["rows"].items():
+                print(f"  {name:66s} {r['wall']:9.4f} {r['ratio']:9.2f} {r['compile']:11.1f}")
+
+    print(f"\nEngine throughput against ensemble size (fresh process each, calls of at most 4096 launches; load "
+          f"after {results['load_after_sizes']})")  # fmt: skip
+    for s in results["sizes"]:
+        print(f"  n = {s['n']:>7d}: {s['launches_per_s']:8.1f} launches/s over {s['total']:.1f} s, "
+              f"peak RSS {s['rss_mb']:.0f} MB")  # fmt: skip
+
+    if "marginal" in results:
+        mm = results["marginal"]
+        small, large = mm["small"], mm["large"]
+        print(f"\n`{mm['command']}`, as typed (all cores by default), marginal throughput ({large} - {small}) / "
+              f"(t({large}) - t({small})), start-up and cache load in both (cold start at {small}: "
+              f"{mm['cold_small_s']:.1f} s):")  # fmt: skip
+        dprime = "numba (d') /s"
+        print(f"  {'round':>5s} {'t_cli':>15s} {'CLI /s':>8s} {'numba /s':>9s} {'ratio':>6s} {dprime:>13s} "
+              f"{'ratio':>6s} {'load':>6s}")  # fmt: skip
+        for j, r in enumerate(mm["rounds"]):
+            t = r["cli_seconds"]
+            print(f"  {j + 1:5d} {t[0]:6.1f} s {t[1]:5.1f} s {r['cli_marginal']:8.0f} {r['numba_marginal']:9.0f} "
+                  f"{r['ratio_to_numba']:6.2f} {r['numba_crowbar_steps_marginal']:13.0f} "
+                  f"{r['ratio_to_numba_crowbar_steps']:6.2f} {r['load'][0]:6.2f}")  # fmt: skip
+        print(f"  median: CLI {mm['cli_marginal']:.0f} launches/s, {mm['ratio_to_numba']:.2f}x Numba (d) "
+              f"({mm['numba_marginal']:.0f}/s), {mm['ratio_to_numba_crowbar_steps']:.2f}x Numba (d') "
+              f"({mm['numba_crowbar_steps_marginal']:.0f}/s)")  # fmt: skip
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1024, help="launches for (a) and (d)")
@@ -368,44 +431,48 @@ def main(argv=None) -> int:
     ap.add_argument("--scipy-n", type=int, default=8, help="launches for (c)")
     ap.add_argument("--sizes", default="100,1000,10000", help="ensemble sizes for the engine sweep")
     ap.add_argument("--full", action="store_true", help="add 10^5 to the size sweep (long)")
-    ap.add_argument("--devices", type=int, default=os.cpu_count() or 1, help="CPU devices = cores used")
+    ap.add_argument("--devices", type=int, default=None, help="CPU devices = cores used (default: all usable)")
     ap.add_argument("--lanes", type=int, default=None)
     ap.add_argument("--chunk", type=int, default=4096, help="engine call size in the size sweep")
     ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=3, help="alternating rounds of the CLI measure (median counts)")
+    ap.add_argument("--cli-sizes", default=f"{CLI_SMALL},{CLI_LARGE}", help="the CLI measure's two ensemble sizes")
     ap.add_argument("--no-cli", action="store_true", help="skip the CLI marginal-throughput measure")
+    ap.add_argument("--no-gradients", action="store_true", help="skip the gradient rows")
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "bench_ensemble.json"))
     ap.add_argument("--_child-size", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
 
-    import jax
+    import jaxrail
 
-    jax.config.update("jax_num_cpu_devices", args.devices)
+    devices = jaxrail.use_cpu_cores(args.devices)  # one CPU device per usable core, as the CLI
     from jaxrail.solve import engine
 
     lanes = args.lanes or engine.DEFAULT_LANES
     if args._child_size is not None:
-        print(json.dumps(child_size(args._child_size, lanes, args.devices, args.chunk)))
+        print(json.dumps(child_size(args._child_size, lanes, devices, args.chunk)))
         return 0
 
     load0 = os.getloadavg()
     cpu = platform.processor() or platform.machine()
-    print(f"machine: {cpu}, {os.cpu_count()} cores, load {load0}", file=sys.stderr)
-    results: dict = dict(machine=dict(cores=os.cpu_count(), platform=platform.platform(), load_before=load0))
+    print(f"machine: {cpu}, {os.cpu_count()} cores ({devices} usable), load {load0}", file=sys.stderr)
+    results: dict = dict(machine=dict(cores=os.cpu_count(), devices=devices, platform=platform.platform(),
+                                      load_before=load0))  # fmt: skip
     print("(d) numba ...", file=sys.stderr, flush=True)
-    numba_r = bench_numba(args.n, args.devices, args.repeat)
+    numba_r = bench_numba(args.n, devices, args.repeat)
     print("(a) engine ...", file=sys.stderr, flush=True)
-    eng = bench_engine(args.n, lanes, args.devices, args.repeat)
+    eng = bench_engine(args.n, lanes, devices, args.repeat)
     print("(a') engine, XLA's vector field ...", file=sys.stderr, flush=True)
-    eng_xla = bench_engine(args.n, lanes, args.devices, args.repeat, fused=False)
+    eng_xla = bench_engine(args.n, lanes, devices, args.repeat, fused=False)
     print("(b) naive vmap(diffeqsolve) ...", file=sys.stderr, flush=True)
     naive = bench_naive(args.naive_n, 1)
     print("(c) scipy ...", file=sys.stderr, flush=True)
-    scipy_r = bench_scipy(args.scipy_n, args.devices)
+    scipy_r = bench_scipy(args.scipy_n, devices)
     print("(d) numba again, and (d') with jaxrail's crowbar steps ...", file=sys.stderr, flush=True)
-    numba_r2 = bench_numba(args.n, args.devices, args.repeat)
+    numba_r2 = bench_numba(args.n, devices, args.repeat)
     if numba_r2["wall"] < numba_r["wall"]:
         numba_r = numba_r2
-    numba_cs = bench_numba(args.n, args.devices, args.repeat, crowbar_steps=True)
+    numba_cs = bench_numba(args.n, devices, args.repeat, crowbar_steps=True)
     rows = [
         row("(a) jaxrail engine", eng, numba_r),
         row("(a') engine, XLA's kernels", eng_xla, numba_r),
@@ -416,47 +483,27 @@ def main(argv=None) -> int:
     ]
     results["table"] = rows
     results["engine"] = dict(
-        lanes=lanes, devices=args.devices, gouging_fraction=eng["gouging"], lean_right_fraction=eng["lean_right"]
+        lanes=lanes, devices=devices, gouging_fraction=eng["gouging"], lean_right_fraction=eng["lean_right"]
     )
-    print(f"\nReference ensemble (No.04, rtol 1e-6, atol 1e-9), {args.devices} cores, load {load0}")
-    print(f"{'':30s} {'n':>6s} {'launch/s':>9s} {'steps':>7s} {'max':>6s} {'us/step/core':>13s} "
-          f"{'cpu us/step':>11s} {'cpu/wall':>8s} {'compile s':>9s} {'vs numba':>9s}")  # fmt: skip
-    for r in rows:
-        cpu = "-" if r["cpu_us_per_step"] is None else f"{r['cpu_us_per_step']:.2f}"
-        par = "-" if r["cpu_over_wall"] is None else f"{r['cpu_over_wall']:.2f}"
-        print(f"{r['name']:30s} {r['n']:6d} {r['launches_per_s']:9.1f} {r['mean_steps']:7.0f} {r['max_steps']:6.0f} "
-              f"{r['us_per_step_per_core']:13.2f} {cpu:>11s} {par:>8s} {r['compile_s']:9.1f} "
-              f"{r['throughput_vs_numba']:9.2f}")  # fmt: skip
+    results["load_after_table"] = os.getloadavg()
 
-    print("\nfit gradient ...", file=sys.stderr, flush=True)
-    g = bench_gradient(args.repeat)
-    results["gradient"] = g
-    print(f"\nfit gradient (jax.grad of a current residual w.r.t. K_w, lambda): forward {g['forward']['wall']:.3f} s, "
-          f"gradient {g['gradient']['wall']:.3f} s, ratio {g['ratio']:.1f} (compile {g['forward']['compile']:.1f} s "
-          f"and {g['gradient']['compile']:.1f} s)")  # fmt: skip
+    if not args.no_gradients:
+        print("gradients ...", file=sys.stderr, flush=True)
+        results["gradient"] = bench_gradient(args.repeat)
+        results["load_after_gradients"] = os.getloadavg()
 
     sizes = [int(s) for s in args.sizes.split(",") if s]
     if args.full:
         sizes.append(100_000)
-    print("\nsize sweep ...", file=sys.stderr, flush=True)
-    sweep = size_sweep(sizes, lanes, args.devices, args.chunk)
-    results["sizes"] = sweep
-    print("\nengine throughput against ensemble size (fresh process each, calls of at most --chunk launches)")
-    for s in sweep:
-        print(f"  n = {s['n']:>7d}: {s['launches_per_s']:8.1f} launches/s over {s['total']:.1f} s, "
-              f"peak RSS {s['rss_mb']:.0f} MB")  # fmt: skip
+    print("size sweep ...", file=sys.stderr, flush=True)
+    results["sizes"] = size_sweep(sizes, lanes, devices, args.chunk)
+    results["load_after_sizes"] = os.getloadavg()
 
     if not args.no_cli:
-        print("\nCLI marginal throughput ...", file=sys.stderr, flush=True)
-        m = marginal(args.devices, args.devices)
-        results["marginal"] = m
-        print(f"\n`jaxrail ensemble` marginal throughput (4608 - 512) / (t(4608) - t(512)), start-up and compile "
-              f"included, persistent cache warm: {m['cli_marginal']:.1f} launches/s "
-              f"(t = {m['cli_seconds']['512']:.1f} s and {m['cli_seconds']['4608']:.1f} s; cold start at 512: "
-              f"{m['cli_seconds']['cold_512']:.1f} s)")  # fmt: skip
-        print(f"numba the same way: {m['numba_marginal']:.1f} launches/s, ratio {m['ratio_to_numba']:.2f}; "
-              f"numba with jaxrail's crowbar steps: {m['numba_crowbar_steps_marginal']:.1f} launches/s, "
-              f"ratio {m['ratio_to_numba_crowbar_steps']:.2f}")  # fmt: skip
+        print("CLI marginal throughput, as a user types it ...", file=sys.stderr, flush=True)
+        small, large = (int(v) for v in args.cli_sizes.split(","))
+        results["marginal"] = marginal(devices, args.rounds, small, large)
+    print_report(results)
     results["machine"]["load_after"] = os.getloadavg()
     path = Path(args.json)
     path.parent.mkdir(parents=True, exist_ok=True)
