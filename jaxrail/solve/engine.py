@@ -19,8 +19,10 @@ per iteration, with diffrax's own pieces:
   instead of 2.2 us per lane);
 - per lane, the step-size control of `simulate` (`simulate.step_controller`:
   diffrax's PID controller with the trigger times as jump times, M2, and a
-  step boundary at each crowbar), started as `diffeqsolve` starts it, so
-  with XLA's vector field a launch takes exactly the steps of
+  step boundary at each crowbar and at each predicted contact switch, whose
+  times, `step_control.switch_times`, are evaluated for all lanes at once),
+  started as `diffeqsolve` starts it, so with XLA's vector field a launch
+  takes exactly the steps of
   `vmap(diffeqsolve)` (batched, XLA rounds the vector field as here; a
   launch solved alone can part from it at round-off, within solver error);
 - the muzzle y = L_b (M6) located inside the final step on the solver's dense
