@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
 import xarray as xr
 
-from jaxrail.io.files import atomic_path
+from jaxrail.errors import excerpt
+from jaxrail.io.files import atomic_path, output_failed
 from jaxrail.solve.results import Solution
 
 _VARIABLES = {
@@ -38,20 +40,26 @@ def trajectory_dataset(solution: Solution, config: dict, name: str = "") -> xr.D
         dims = ("time", "module") if values.ndim == 2 else ("time",)
         data[var] = (dims, values, {"units": unit, "long_name": long_name})
     data["current"] = ("time", np.asarray(states.current), {"units": "A", "long_name": "launcher current"})
-    ds = xr.Dataset(data, coords={"time": ("time", np.asarray(solution.ts), {"units": "s"})})
-    summary = solution.summary.to_dict()
+    ds = xr.Dataset(data, coords={"time": ("time", np.asarray(solution.ts), {"units": "s", "long_name": "time"})})
+    summary = solution.summary.to_dict()  # None for what the launch did not reach
     ds.attrs.update(
+        Conventions="CF-1.10",
         title=f"jaxrail launch {name}".strip(),
         jaxrail_version=__version__,
         config_json=json.dumps(config),
         summary_json=json.dumps(summary),
-        **{f"summary_{k}": v for k, v in summary.items()},
+        **{f"summary_{k}": math.nan if v is None else v for k, v in summary.items()},
     )
     return ds
 
 
 def write_netcdf_atomic(ds: xr.Dataset, path: str | Path) -> Path:
-    """Write `ds` to netCDF at `path` atomically (`jaxrail.io.files`)."""
+    """Write `ds` to netCDF at `path` atomically (`jaxrail.io.files`); a
+    write that fails (a full disk: the netCDF library's "HDF error") raises
+    OutputError naming `path`, and `path` is left as it was."""
     with atomic_path(path) as tmp:
-        ds.to_netcdf(tmp, engine="netcdf4")
+        try:
+            ds.to_netcdf(tmp, engine="netcdf4")
+        except RuntimeError as e:  # netCDF4 reports a failed write (ENOSPC, EFBIG) as "NetCDF: HDF error"
+            raise output_failed(Path(path), excerpt(str(e), 120)[1:-1]) from None
     return Path(path)

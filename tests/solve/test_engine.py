@@ -38,7 +38,7 @@ from jaxrail.physics.params import Start
 from jaxrail.physics.state import index
 from jaxrail.solve import engine
 from jaxrail.solve.launch import simulate, solve_launch
-from jaxrail.solve.results import ResultCode
+from jaxrail.solve.results import AT_MUZZLE, LEAN_NOT_REACHED, ResultCode
 
 N = 20
 NAN_LAUNCH, UNCHARGED_LAUNCH = 4, 5
@@ -234,7 +234,12 @@ def test_failing_launches_flagged_others_complete(runs, references):
     assert codes[NAN_LAUNCH] == ResultCode.FAILED
     assert int(references["sim"][NAN_LAUNCH].result) == ResultCode.FAILED
     assert codes[UNCHARGED_LAUNCH] == ResultCode.NO_EXIT
-    assert float(res.exit_time[UNCHARGED_LAUNCH]) == pytest.approx(10e-3, rel=1e-12)
+    # what a launch short of the muzzle did not reach is NaN, never t_max or 0
+    for i in (NAN_LAUNCH, UNCHARGED_LAUNCH):
+        for name in AT_MUZZLE[:-1]:
+            assert np.isnan(float(getattr(res, name)[i])), (i, name)
+        assert int(res.lean_side[i]) == LEAN_NOT_REACHED
+    assert float(res.peak_current[UNCHARGED_LAUNCH]) == 0.0 and int(res.num_steps[UNCHARGED_LAUNCH]) > 0
     others = np.delete(codes, [NAN_LAUNCH, UNCHARGED_LAUNCH])
     assert np.all(others == ResultCode.MUZZLE)
     # the NaN launch fails at once: its lane goes on to the next launch
@@ -273,6 +278,26 @@ def test_max_steps_flags_each_launch(batch):
     assert np.all(steps[others] == 120)
     assert codes[NAN_LAUNCH] == ResultCode.FAILED
     assert codes[UNCHARGED_LAUNCH] in (ResultCode.NO_EXIT, ResultCode.MAX_STEPS)
+
+
+def test_long_barrels_reach_the_muzzle(batch):
+    """The engine locates the muzzle with simulate's root find (M6), on a
+    tolerance relative to L_b: barrels from 0.5 to 30 m (12 m among them,
+    issue 14) all reach it, at exit times that grow with the barrel, and
+    agree with simulate within solver error."""
+    params, starts = batch
+    good = jnp.asarray([i for i in range(N) if i not in (NAN_LAUNCH, UNCHARGED_LAUNCH)])
+    params, starts = take(params, good), take(starts, good)
+    barrels = np.sort(np.concatenate([np.geomspace(0.5, 30.0, len(good) - 1), [12.0]]))
+    params = eqx.tree_at(lambda p: p.launcher.L_b, params, jnp.asarray(barrels))
+    res = engine.run_batch(params, starts, lanes=8, devices=1, t_max=0.02).summary
+    np.testing.assert_array_equal(np.asarray(res.result), ResultCode.MUZZLE)
+    assert np.all(np.diff(np.asarray(res.exit_time)) > 0)
+    for i in (int(np.argmax(barrels == 12.0)), len(barrels) - 1):
+        sim = simulate(take(params, i), take(starts, i), t_max=jnp.asarray(0.02), n_save=3).summary
+        assert int(sim.result) == ResultCode.MUZZLE
+        assert float(res.exit_time[i]) == pytest.approx(float(sim.exit_time), rel=1e-5)
+        assert float(res.muzzle_velocity[i]) == pytest.approx(float(sim.muzzle_velocity), rel=1e-5)
 
 
 def test_two_devices_change_no_result(runs, tmp_path):
