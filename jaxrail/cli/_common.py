@@ -134,6 +134,17 @@ def check_failed(command: str, counts: dict, max_failed: float, where: str = "")
     return True
 
 
+def add_kernels(p: argparse.ArgumentParser) -> None:
+    """--kernels auto|on|off: the engine's compiled lane kernels (`engine.resolve_kernels`)."""
+    p.add_argument(
+        "--kernels",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="the engine's compiled lane kernels: auto (default) uses them on JAX's CPU backend where a C++ "
+        "compiler builds them, on requires them, off runs XLA's evaluation (results agree to round-off)",
+    )
+
+
 def add_force(p: argparse.ArgumentParser) -> None:
     """--force: replace existing output files (refused by default)."""
     p.add_argument(

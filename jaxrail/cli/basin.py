@@ -9,6 +9,7 @@ import time
 
 from jaxrail.cli._common import (
     add_force,
+    add_kernels,
     add_max_failed,
     add_scenario_args,
     figure_file,
@@ -62,6 +63,7 @@ def register(sub) -> None:
     p.add_argument("--devices", type=positive_int, help="use the first N local devices (default: all)")
     p.add_argument("--out", metavar="BASIN.nc", help="write the map (netCDF)")
     p.add_argument("--plot", metavar="BASIN.png", help="draw the map")
+    add_kernels(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--json", action="store_true", help="print a summary as one JSON object on stdout")
     add_max_failed(p)
@@ -91,7 +93,15 @@ def run(args) -> int:
     theta0 = np.radians(grid(*args.theta0_deg))
     t0 = time.perf_counter()
     try:
-        ds = basin_map(scenario, x0, theta0, lanes=args.lanes, devices=args.devices, progress=not args.no_progress)
+        ds = basin_map(
+            scenario,
+            x0,
+            theta0,
+            lanes=args.lanes,
+            devices=args.devices,
+            progress=not args.no_progress,
+            kernels=args.kernels,
+        )
     except ConfigError:
         raise
     except ValueError as e:

@@ -6,7 +6,14 @@ import argparse
 import sys
 import time
 
-from jaxrail.cli._common import add_force, add_max_failed, add_scenario_args, positive_int, scenario_from_args
+from jaxrail.cli._common import (
+    add_force,
+    add_kernels,
+    add_max_failed,
+    add_scenario_args,
+    positive_int,
+    scenario_from_args,
+)
 from jaxrail.errors import excerpt
 
 HELP = """Run N launches with random inputs and report gouging statistics (docs/model.md M11).
@@ -91,6 +98,7 @@ def add_ensemble_args(p: argparse.ArgumentParser) -> None:
         type=positive_int,
         help="use the first N local devices (default: all; on CPU one device per usable core)",
     )
+    add_kernels(p)
     p.add_argument("--scheduler", metavar="ADDRESS", help="run the chunks on a dask.distributed scheduler")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
@@ -151,6 +159,7 @@ def ensemble_options(args) -> dict:
         lanes=args.lanes,
         thresholds=parse_thresholds(args.threshold),
         progress=not args.no_progress,
+        kernels=args.kernels,
     )
 
 

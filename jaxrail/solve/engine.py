@@ -116,6 +116,9 @@ def _row_vector_field(t, z, params):
 
 
 _warned_unavailable = False
+# set once a kernel could not be built and XLA's evaluation stood in for it
+# (an ensemble that recorded the kernels as used refuses to go on then)
+kernels_fell_back = False
 
 
 def _lanewise(fn, fused: bool):
@@ -128,11 +131,12 @@ def _lanewise(fn, fused: bool):
         return vmapped
 
     def call(*args):
-        global _warned_unavailable
+        global _warned_unavailable, kernels_fell_back
         one_lane = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[:-1], x.dtype), args)
         try:
             return kernels.lane_kernel(fn, *one_lane)(*args)
         except kernels.KernelUnavailable as e:
+            kernels_fell_back = True
             if not _warned_unavailable:
                 warnings.warn(f"jaxrail: the engine runs on XLA's kernels only ({e})", stacklevel=2)
                 _warned_unavailable = True
@@ -638,6 +642,46 @@ def kernels_by_default() -> bool:
     JAX's CPU backend, for which they are built (an XLA FFI call for the host);
     on a GPU or another accelerator the engine runs on XLA's evaluation."""
     return jax.default_backend() == "cpu"
+
+
+KERNEL_MODES = ("auto", "on", "off")
+
+
+@functools.lru_cache(maxsize=1)
+def kernels_unavailable() -> str | None:
+    """Why the compiled lane kernels cannot be used in this process (no C++
+    compiler, an unwritable JAXRAIL_KERNEL_DIR, not JAX's CPU backend), or
+    None when they can: a one-lane kernel is built and loaded to find out
+    (cached in JAXRAIL_KERNEL_DIR after the first time)."""
+    if jax.default_backend() != "cpu":
+        return f"they are built for JAX's CPU backend, and this process runs on {jax.default_backend()!r}"
+    try:
+        probe = kernels.lane_kernel(lambda x: 2.0 * x + 1.0, jax.ShapeDtypeStruct((), jnp.float64))
+        jax.block_until_ready(probe(jnp.zeros(2)))
+    except kernels.KernelUnavailable as e:
+        return str(e)
+    return None
+
+
+def resolve_kernels(mode: str | bool | None = "auto") -> bool:
+    """Whether a run uses the compiled lane kernels, for `--kernels`: "auto"
+    (or None) uses them on JAX's CPU backend where they can be built
+    (`kernels_unavailable`), "on" (or True) requires them (InputError, one
+    line, where they cannot be used), "off" (or False) runs XLA's
+    evaluation. The two agree to round-off, not bit for bit, so an ensemble
+    records the answer in its fingerprint."""
+    from jaxrail.errors import InputError
+
+    if mode is None or mode is True or mode is False:
+        mode = {None: "auto", True: "on", False: "off"}[mode]
+    if mode not in KERNEL_MODES:
+        raise InputError(f"--kernels must be one of {', '.join(KERNEL_MODES)}, got {mode!r}")
+    if mode == "off":
+        return False
+    why = kernels_unavailable()
+    if why is not None and mode == "on":
+        raise InputError(f"--kernels on: the compiled lane kernels cannot be used: {why.splitlines()[0]}")
+    return why is None
 
 
 def run_batch(

@@ -18,16 +18,18 @@ def basin_map(
     chunk: int | None = None,
     devices=None,
     progress: bool = True,
+    kernels: str | bool = "auto",
 ) -> xr.Dataset:
     """Leaning side (M11) of every start on the grid x0_values [m] x
     theta0_values [rad] (the scenario's v_x0, omega0), through the ensemble
     engine. Returns a Dataset on (theta0, x0): lean_side (+1 right, -1 left,
     0 none), lean_mean [m], wear_difference W_1 - W_2 [m], result, and the
-    gouging onset and its side when the engine reports them."""
+    gouging onset and its side when the engine reports them. kernels: as
+    `run_ensemble`'s ("auto", "on", "off")."""
     from tqdm.auto import tqdm
 
     from jaxrail.solve.engine import DEFAULT_LANES
-    from jaxrail.studies.ensemble import DEFAULT_CHUNK, _local_devices, ensemble_memory, run_inputs
+    from jaxrail.studies.ensemble import DEFAULT_CHUNK, _local_devices, ensemble_memory, progress_enabled, run_inputs
     from jaxrail.studies.sampling import validate_inputs
     from jaxrail.studies.spec import EnsembleSpec
 
@@ -43,7 +45,9 @@ def basin_map(
     T, X = np.meshgrid(theta0_values, x0_values, indexing="ij")
     validate_inputs(scenario, {"start.x0": X.ravel(), "start.theta0": T.ravel()}, what="basin grid")
     lanes = min(int(lanes or DEFAULT_LANES), -(-chunk // len(_local_devices(devices))))
-    spec = EnsembleSpec(scenario, 0, (), lanes)
+    from jaxrail.solve.engine import resolve_kernels
+
+    spec = EnsembleSpec(scenario, 0, (), lanes, kernels=resolve_kernels(kernels))
     start = scenario.config["start"]
     grid = {
         "start.x0": X.ravel(),
@@ -57,7 +61,9 @@ def basin_map(
 
     import sys
 
-    with tqdm(total=n, desc=f"basin {scenario.name}", unit="launch", file=sys.stderr, disable=not progress) as bar:
+    with tqdm(
+        total=n, desc=f"basin {scenario.name}", unit="launch", file=sys.stderr, disable=not progress_enabled(progress)
+    ) as bar:
         out = run_inputs(spec, inputs_of, np.arange(n), chunk=chunk, devices=devices, progress=bar)
     shape = X.shape
 
@@ -98,6 +104,7 @@ def basin_map(
             "scenario": scenario.name,
             "config_json": json.dumps(scenario.config),
             "lanes": spec.lanes,
+            "lane_kernels": "on" if spec.kernels else "off",
             "jaxrail_version": __version__,
         },
     )

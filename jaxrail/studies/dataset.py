@@ -160,6 +160,7 @@ def ensemble_dataset(spec: EnsembleSpec, n: int, inputs: dict, outputs: dict, sp
         atol=float(s["atol"]),
         t_max=float(s["t_max"]),
         max_steps=int(s["max_steps"]),
+        lane_kernels="on" if spec.kernels else "off",  # compiled lane kernels or XLA's evaluation (round-off)
         distributions_json=json.dumps([d.to_dict() for d in spec.distributions]),
         config_json=json.dumps(spec.scenario.config),
         config_hash=spec_hash,

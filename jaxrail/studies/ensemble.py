@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import shutil
 import sys
 import time
@@ -59,6 +60,7 @@ from jaxrail.studies.checkpoint import (
     _write_chunk,
     checkpoint_dir,
     read_checkpoint,
+    read_manifest,
     remove_stale_temporaries,
 )
 from jaxrail.studies.dataset import ensemble_dataset, load_ensemble
@@ -98,6 +100,7 @@ def _engine_options(spec: EnsembleSpec) -> dict:
         max_steps=int(s["max_steps"]),
     )
     opts["lanes"] = spec.lanes
+    opts["fused"] = spec.kernels
     if spec.thresholds:
         opts["thresholds"] = Thresholds(**dict(spec.thresholds))
     return opts
@@ -177,11 +180,17 @@ def run_launches(spec: EnsembleSpec, indices, *, chunk: int | None = None, devic
 def run_inputs(spec: EnsembleSpec, inputs_of, indices, *, chunk=None, devices=None, progress=None) -> dict:
     """As `run_launches` for any inputs: `inputs_of(indices)` gives the SI
     inputs {section.key: array} of those launches (a grid, say)."""
+    from jaxrail.solve import engine
     from jaxrail.solve.engine import run_batch
 
     devices = _local_devices(devices)
+    if spec.kernels and (why := engine.kernels_unavailable()) is not None:  # a dask worker without a compiler
+        raise _kernels_lost(why)
     indices = np.asarray(indices, dtype=np.int64)
-    size = per_device_batch(chunk or len(indices), len(devices), spec.lanes)
+    size = min(
+        per_device_batch(chunk or len(indices), len(devices), spec.lanes),
+        per_device_batch(CALL_PER_DEVICE, 1, spec.lanes),
+    )
     opts = _engine_options(spec)
     params, start = spec.scenario.params, spec.scenario.start
 
@@ -200,11 +209,53 @@ def run_inputs(spec: EnsembleSpec, inputs_of, indices, *, chunk=None, devices=No
         real = order >= 0
         placed = np.where(real, part[np.maximum(order, 0)], part[-1])
         batch = _idle(*apply_inputs(params, start, inputs_of(placed)), ~real)
+        first = (size, d, repr(sorted(opts.items()))) not in _compiled
+        if first and progress is not None:
+            progress.set_postfix_str("compiling (first call)", refresh=True)
         out = flatten_outputs(run_batch(*batch, **opts))
+        _compiled.add((size, d, repr(sorted(opts.items()))))
+        if first and progress is not None:
+            progress.set_postfix_str("", refresh=False)
+        if spec.kernels and engine.kernels_fell_back:
+            raise _kernels_lost("a kernel could not be built (see the warning)")
         results.append({k: v[slots] for k, v in out.items()})
         if progress is not None:
             progress.update(len(part))
     return {k: np.concatenate([r[k] for r in results]) for k in results[0]}
+
+
+def _kernels_lost(why: str):
+    from jaxrail.errors import InputError
+
+    return InputError(
+        "this run uses the compiled lane kernels (its fingerprint says so), but here they cannot be used "
+        f"({why.splitlines()[0]}); "
+        "its launches would differ at round-off: rerun with --kernels off (as a new run)"
+    )
+
+
+# an engine call's launches per device at most: a --chunk (checkpoint) of
+# more is run as several calls of this size, so that the progress bar moves
+# within it (every call; ~3 s on 2 cores). Calls of 2048 per device lose
+# little to the tail of a call (docs/performance.md); the results do not
+# depend on how the launches are cut into calls.
+CALL_PER_DEVICE = 2048
+_compiled: set = set()  # the engine calls this process has made (shape and options): the first one compiles
+
+
+def progress_enabled(requested: bool = True, stream=None) -> bool:
+    """Whether to draw a progress bar: asked for, on a terminal (`stream`,
+    default stderr) and TQDM_DISABLE unset (or empty, 0, false: tqdm's own
+    reading of it is overridden by an explicit `disable`, so it is read here)."""
+    stream = sys.stderr if stream is None else stream
+    if not requested:
+        return False
+    if os.environ.get("TQDM_DISABLE", "").strip().lower() not in ("", "0", "false", "no"):
+        return False
+    try:
+        return bool(stream.isatty())
+    except (AttributeError, ValueError):  # no stream, or a closed one
+        return False
 
 
 def _chunk_task(spec: EnsembleSpec, start: int, stop: int, chunk: int) -> tuple[int, int, dict]:
@@ -228,6 +279,7 @@ def run_ensemble(
     devices=None,
     client=None,
     progress: bool = True,
+    kernels: str | bool = "auto",
 ) -> Ensemble:
     """Run n launches of `scenario` with random inputs and return (and, given
     `out`, write) the per-launch dataset.
@@ -245,7 +297,12 @@ def run_ensemble(
     replace an existing `out` and discard a checkpoint (else both are
     refused); devices: local JAX devices (None: all, an int: the first that
     many); client: a dask.distributed Client to run the chunks on;
-    progress: tqdm bar on stderr.
+    progress: a progress bar on stderr (`progress_enabled`: only on a
+    terminal, not with TQDM_DISABLE); kernels: "auto" (the compiled lane
+    kernels on JAX's CPU backend where a C++ compiler builds them), "on"
+    (required: InputError where they cannot be used), "off" (XLA's
+    evaluation); recorded in the fingerprint, so a resume with another
+    answer is refused.
 
     Before anything runs: the destination is checked
     (`jaxrail.io.files.check_output`), the memory the run needs is
@@ -265,7 +322,9 @@ def run_ensemble(
     n_devices = 1 if client is not None else len(_local_devices(devices))
     share = -(-chunk // n_devices)  # a call's launches per device
     lanes = min(int(lanes or DEFAULT_LANES), share)  # more lanes than launches would only be idle
-    spec = make_spec(scenario, seed, vary, default_starts=default_starts, lanes=lanes, thresholds=thresholds)
+    spec = make_spec(
+        scenario, seed, vary, default_starts=default_starts, lanes=lanes, thresholds=thresholds, kernels=kernels
+    )
     if out is not None:
         check_output(out, "--out", force=overwrite, exist_ok=resume)
     ensemble_memory(n, chunk, len(spec.distributions) + len(START_KEYS))
@@ -282,6 +341,7 @@ def run_ensemble(
         remove_stale_temporaries(ckpt)
         done: dict[tuple[int, int], dict] = {}
         if resume and ckpt.exists():
+            _same_kernels(read_manifest(ckpt), spec, ckpt)
             done = read_checkpoint(ckpt, spec_hash, n)
         elif resume and out.exists():
             t0 = time.perf_counter()
@@ -313,7 +373,7 @@ def _run(spec, spec_hash, n, chunk, inputs, out, done, devices, client, progress
         desc=f"ensemble {spec.scenario.name}",
         unit="launch",
         file=sys.stderr,
-        disable=not progress,
+        disable=not progress_enabled(progress),
         dynamic_ncols=True,
     )
 
@@ -359,6 +419,21 @@ def _run(spec, spec_hash, n, chunk, inputs, out, done, devices, client, progress
             raise Interrupted(f"while writing {out}: {_kept(done, n, ckpt)}") from None
         shutil.rmtree(ckpt, ignore_errors=True)  # ... so the checkpoint goes only once the file is durable
     return Ensemble(ds, computed, time.perf_counter() - t0, Path(out) if out is not None else None)
+
+
+def _same_kernels(manifest: dict, spec: EnsembleSpec, ckpt: Path) -> None:
+    """A ResumeError saying so when the checkpoint's launches were computed
+    with the compiled lane kernels and this run's are not, or the reverse
+    (the config hash differs too; this says which option to give)."""
+    was = (manifest.get("fingerprint") or {}).get("kernels")
+    if isinstance(was, bool) and was != spec.kernels:
+        said = {True: "on", False: "off"}
+        raise ResumeError(
+            f"{ckpt}: its launches were computed with --kernels {said[was]}, this run's resolve to "
+            f"--kernels {said[spec.kernels]} (the two differ at round-off); resume with --kernels {said[was]}"
+            + (" on a machine with a C++ compiler" if was else "")
+            + ", or start afresh with --force"
+        )
 
 
 def _kept(done: dict, n: int, ckpt: Path | None) -> str:

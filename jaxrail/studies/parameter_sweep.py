@@ -180,7 +180,7 @@ def _finished_sweep(path: Path, points, key, values, n, seed, options, t0):
         raise ResumeError(
             f"{path}: exists but is not a sweep file ({type(e).__name__}); refusing to resume over it"
         ) from None
-    kw = {k: options[k] for k in ("default_starts", "lanes", "thresholds") if k in options}
+    kw = {k: options[k] for k in ("default_starts", "lanes", "thresholds", "kernels") if k in options}
     expected = [make_spec(sc, seed, vary, **kw).config_hash() for sc, vary in points]
     labels = _labels(values)
     same = (

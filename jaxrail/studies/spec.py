@@ -54,16 +54,25 @@ class EnsembleSpec:
     lanes: the engine's lane count (None: its default; speed only, so not
     hashed); thresholds: gouging
     criterion thresholds (`jaxrail.physics.gouging.Thresholds` keywords, SI), empty
-    for the defaults."""
+    for the defaults; kernels: whether the engine evaluates the vector field
+    and the per-step quantities as the compiled lane kernels (True) or by
+    XLA (False), which agree to round-off only, so it is hashed (a resume
+    never mixes the two); None: `engine.resolve_kernels("auto")`."""
 
     scenario: Scenario
     seed: int
     distributions: tuple[Distribution, ...]
     lanes: int | None = None
     thresholds: tuple[tuple[str, float], ...] = ()
+    kernels: bool | None = None
 
     def __post_init__(self):
         check_seed(self.seed)
+        if self.kernels is None:
+            from jaxrail.solve.engine import resolve_kernels
+
+            object.__setattr__(self, "kernels", resolve_kernels("auto"))
+        object.__setattr__(self, "kernels", bool(self.kernels))
         if self.lanes is None:
             object.__setattr__(self, "lanes", DEFAULT_LANES)
         if not (isinstance(self.lanes, (int, np.integer)) and self.lanes >= 1):
@@ -91,6 +100,7 @@ class EnsembleSpec:
             "seed": self.seed,
             "code": code_digest(),
             "thresholds": self.resolved_thresholds(),
+            "kernels": self.kernels,
         }
 
     def resolved_thresholds(self) -> dict:
@@ -119,9 +129,14 @@ class EnsembleSpec:
         return out
 
 
-def make_spec(scenario, seed, vary=(), *, default_starts=True, lanes=None, thresholds=None) -> EnsembleSpec:
-    """The EnsembleSpec `run_ensemble` runs for these arguments."""
+def make_spec(
+    scenario, seed, vary=(), *, default_starts=True, lanes=None, thresholds=None, kernels="auto"
+) -> EnsembleSpec:
+    """The EnsembleSpec `run_ensemble` runs for these arguments (kernels:
+    "auto", "on", "off" or a bool, `engine.resolve_kernels`)."""
+    from jaxrail.solve.engine import resolve_kernels
     from jaxrail.studies.sampling import resolve_distributions
 
     distributions = resolve_distributions(vary, default_starts)
-    return EnsembleSpec(scenario, int(seed), distributions, lanes, tuple((thresholds or {}).items()))
+    thresholds = tuple((thresholds or {}).items())
+    return EnsembleSpec(scenario, int(seed), distributions, lanes, thresholds, resolve_kernels(kernels))

@@ -6,6 +6,7 @@ Tiny ensembles of No.04 physics on a 0.5 m barrel with 4 engine lanes keep
 the file fast; every test shares the same compiled shapes where it can.
 """
 
+import dataclasses
 import json
 import os
 import signal
@@ -580,3 +581,128 @@ def test_the_check_finds_a_missing_unit(reference):
         "num_rejected has no units",
         "gouge_onset has no flag_values/flag_meanings pair",
     ]
+
+
+def _no_compiler(monkeypatch):
+    """This process as one without a C++ compiler: the kernels unavailable."""
+    from jaxrail.solve import engine
+
+    monkeypatch.setattr(engine, "kernels_unavailable", lambda: "no C++ compiler 'g++' found (set CXX)")
+
+
+def test_the_kernels_setting_is_in_the_fingerprint(scenario):
+    """Issue 15, item 4: the compiled lane kernels and XLA's evaluation agree
+    to round-off only, so which one computed the launches is hashed."""
+    from jaxrail.studies.spec import make_spec
+
+    off = make_spec(scenario, 5, kernels="off")
+    on = dataclasses.replace(off, kernels=True)  # (as where a compiler builds them)
+    assert on.fingerprint()["kernels"] is True and off.fingerprint()["kernels"] is False
+    assert on.config_hash() != off.config_hash()
+
+
+def test_a_resume_with_the_other_kernels_setting_is_refused(reference, scenario, tmp_path, monkeypatch, capsys):
+    """Issue 15, item 4: a checkpoint made with the kernels, resumed where
+    --kernels resolves otherwise (off; auto on a machine without a compiler)
+    is refused, saying which setting it was made with, before anything is
+    computed; with the same setting it completes to the uninterrupted file."""
+    from jaxrail.solve import engine
+
+    if engine.kernels_unavailable() is not None:
+        pytest.skip(f"needs the compiled kernels ({engine.kernels_unavailable()})")
+    _, ref_out = reference
+    out = tmp_path / "k.nc"
+    ckpt = _partial(scenario, out, monkeypatch)
+    assert json.loads((ckpt / "manifest.json").read_text())["fingerprint"]["kernels"] is True
+    before = sorted(p.name for p in ckpt.iterdir())
+    assert _ensemble_cli("--n", str(N), *CLI_ARGS, "--out", str(out), "--resume", "--kernels", "off") == 2
+    err = capsys.readouterr().err.strip()
+    assert "computed with --kernels on, this run's resolve to --kernels off" in err and err.count("\n") == 0
+    _no_compiler(monkeypatch)  # auto, where the kernels cannot be built: XLA's evaluation, refused too
+    with pytest.raises(ResumeError, match="resume with --kernels on on a machine with a C"):
+        run_ensemble(scenario, N, seed=5, chunk=8, lanes=LANES, out=out, resume=True, devices=1, progress=False)
+    monkeypatch.undo()
+    assert sorted(p.name for p in ckpt.iterdir()) == before  # nothing computed, nothing set aside
+    assert _ensemble_cli("--n", str(N), *CLI_ARGS, "--out", str(out), "--resume", "--kernels", "on") == 0
+    assert out.read_bytes() == ref_out.read_bytes()
+
+
+def test_kernels_on_without_a_compiler_is_one_line_exit_2(monkeypatch, capsys, tmp_path):
+    _no_compiler(monkeypatch)
+    assert _ensemble_cli("--n", "4", *CLI_ARGS, "--kernels", "on", "--out", str(tmp_path / "x.nc")) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--kernels on: the compiled lane kernels cannot be used: no C++ compiler" in err
+    assert not (tmp_path / "x.nc").exists() and not checkpoint_dir(tmp_path / "x.nc").exists()
+
+
+def test_a_worker_without_the_kernels_refuses_a_kernels_run(scenario, monkeypatch):
+    """A dask worker (any process running a spec's launches) that cannot
+    build the kernels a spec records refuses instead of running XLA's
+    evaluation into the same file."""
+    from jaxrail.errors import InputError
+    from jaxrail.studies.ensemble import run_launches
+    from jaxrail.studies.spec import make_spec
+
+    spec = dataclasses.replace(make_spec(scenario, 5, lanes=LANES, kernels="off"), kernels=True)
+    _no_compiler(monkeypatch)
+    with pytest.raises(InputError, match="rerun with --kernels off"):
+        run_launches(spec, np.arange(4), devices=1)
+
+
+class _Stream:
+    def __init__(self, tty):
+        self.tty = tty
+
+    def isatty(self):
+        return self.tty
+
+
+@pytest.mark.parametrize(
+    "requested, tty, env, shown",
+    [
+        (True, True, None, True),
+        (True, False, None, False),  # stderr a file or a pipe
+        (False, True, None, False),  # --no-progress
+        (True, True, "1", False),
+        (True, True, "True", False),
+        (True, True, "0", True),
+        (True, True, "", True),
+    ],
+)
+def test_the_progress_bar_only_on_a_terminal_without_tqdm_disable(monkeypatch, requested, tty, env, shown):
+    """Issue 15, item 6: the switch, not the timing."""
+    from jaxrail.studies.ensemble import progress_enabled
+
+    monkeypatch.delenv("TQDM_DISABLE", raising=False)
+    if env is not None:
+        monkeypatch.setenv("TQDM_DISABLE", env)
+    assert progress_enabled(requested, _Stream(tty)) is shown
+
+
+def test_the_progress_bar_moves_within_a_chunk_and_says_compiling(scenario, monkeypatch):
+    """Issue 15, item 6: a chunk of more than CALL_PER_DEVICE launches per
+    device is run as several engine calls, the bar advanced after each, and
+    says it is compiling during a shape's first call; the launches are
+    bit-identical to one call of the whole chunk."""
+    import jaxrail.studies.ensemble as E
+    from jaxrail.studies.spec import make_spec
+
+    class Bar:
+        def __init__(self):
+            self.events = []
+
+        def update(self, k):
+            self.events.append(k)
+
+        def set_postfix_str(self, text, refresh=True):
+            self.events.append(text)
+
+    spec = make_spec(scenario, 5, lanes=LANES)
+    whole = E.run_launches(spec, np.arange(8), chunk=8, devices=1)  # one call (the reference's shape)
+    monkeypatch.setattr(E, "CALL_PER_DEVICE", 4)
+    monkeypatch.setattr(E, "_compiled", set())
+    bar = Bar()
+    parts = E.run_launches(spec, np.arange(8), chunk=8, devices=1, progress=bar)
+    assert bar.events == ["compiling (first call)", "", 4, 4]
+    for k in whole:
+        np.testing.assert_array_equal(parts[k], whole[k], err_msg=k)
