@@ -43,7 +43,13 @@ def stub_run(n: int, chunk: int) -> dict:
     def fake(params, starts):
         # outputs of the real engine's structure, made from the inputs
         x = starts.x0 + starts.theta0
-        return jax.tree_util.tree_map(lambda s: jnp.broadcast_to(x, s.shape).astype(s.dtype), struct)
+
+        # (a call's size is its own: a chunk beyond CALL_PER_DEVICE is several calls)
+        def like(s):
+            col = x.reshape(-1, *[1] * (len(s.shape) - 1))
+            return jnp.broadcast_to(col, (x.shape[0], *s.shape[1:])).astype(s.dtype)
+
+        return jax.tree_util.tree_map(like, struct)
 
     def stand_in(params, starts, **kw):
         return fake(params, starts)
