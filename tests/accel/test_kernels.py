@@ -141,6 +141,7 @@ def test_engine_falls_back_to_xla_without_a_compiler(monkeypatch, tmp_path):
     monkeypatch.setenv("JAXRAIL_KERNEL_DIR", str(tmp_path / "kernels"))
     monkeypatch.setattr(kernels, "_REGISTERED", {})
     monkeypatch.setattr(engine, "_warned_unavailable", False)
+    monkeypatch.setattr(engine, "kernels_fell_back", False)  # restored after: later ensembles here use the kernels
     params = engine.broadcast_batch(jaxrail.example(4).params, 2)
     starts = engine.broadcast_batch(jaxrail.example(4).start, 2)
     opts = dict(lanes=8, devices=1, t_max=0.3e-3)  # a short run: the first 0.3 ms
@@ -148,6 +149,7 @@ def test_engine_falls_back_to_xla_without_a_compiler(monkeypatch, tmp_path):
         warnings.simplefilter("always")
         fallback = engine.run_batch(params, starts, **opts, rtol=1.1e-6)  # another tolerance: traced anew
     assert any("XLA" in str(w.message) for w in caught)
+    assert engine.kernels_fell_back  # what an ensemble that records the kernels checks
     xla = engine.run_batch(params, starts, **opts, rtol=1.1e-6, fused=False)
     for a, b in zip(jax.tree_util.tree_leaves(fallback), jax.tree_util.tree_leaves(xla), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
