@@ -86,7 +86,7 @@ def test_console_script_reports_bad_config_without_traceback(tmp_path):
 
 BASIN_KEYS = {
     "n", "shape", "completed", "failed", "lean_right_fraction", "lean_left_fraction", "lean_none_fraction",
-    "wall_time", "out", "plot",
+    "wall_time", "out", "plot", "result_counts",
 }  # fmt: skip
 
 
@@ -124,7 +124,7 @@ def test_basin_json_map_and_figure(tmp_path, capsys):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
     # a grid off the centre (the same engine shapes: no new compilation)
     args = ["basin", "--example", "4", *SHORT, "--x0-mm=0.1,0.2,4", "--theta0-deg=0.1,0.2,2"]
-    args += ["--lanes", "4", "--devices", "1", "--no-progress", "--json", "--out", str(out)]
+    args += ["--lanes", "4", "--devices", "1", "--no-progress", "--json", "--out", str(out), "--force"]
     assert main(args) == 0
     summary = json.loads(capsys.readouterr().out)
     with xr.open_dataset(out) as ds:
