@@ -246,6 +246,29 @@ def test_failing_launches_flagged_others_complete(runs, references):
     assert int(res.num_steps[NAN_LAUNCH]) <= 1
 
 
+def test_kernels_only_on_the_cpu_backend(monkeypatch):
+    """fused=None (the default) means the compiled lane kernels on JAX's CPU
+    backend only: they are a CPU FFI call, and on a GPU the engine runs on
+    XLA's evaluation (docs/performance.md)."""
+    assert jax.default_backend() == "cpu" and engine.kernels_by_default()
+    for backend in ("gpu", "cuda", "rocm", "tpu"):
+        monkeypatch.setattr(jax, "default_backend", lambda b=backend: b)
+        assert not engine.kernels_by_default(), backend
+
+
+def test_default_evaluation_follows_the_backend(batch, runs, monkeypatch):
+    """The default run is the kernels' run on CPU (the fixture's lanes8 run
+    passes no `fused`) and XLA's run where the backend has no kernels."""
+    params, starts = batch
+    monkeypatch.setattr(engine, "kernels_by_default", lambda: False)
+    elsewhere = engine.run_batch(params, starts, lanes=8, devices=1)
+    for key, value in as_numpy(elsewhere).items():
+        np.testing.assert_array_equal(value, as_numpy(runs["xla"])[key], err_msg=key)
+    explicit = engine.run_batch(params, starts, lanes=8, devices=1, fused=True)
+    for key, value in as_numpy(explicit).items():
+        np.testing.assert_array_equal(value, as_numpy(runs["lanes8"])[key], err_msg=key)
+
+
 def test_max_steps_flags_each_launch(batch):
     params, starts = batch
     res = engine.run_batch(params, starts, lanes=8, devices=1, max_steps=120).summary
@@ -321,6 +344,29 @@ def test_hermite_extrema_exact_for_cubics(coeffs):
     s = np.linspace(0.0, 1.0, 200001)
     assert float(hi) == pytest.approx(q(s).max(), abs=1e-12)
     assert float(lo) == pytest.approx(q(s).min(), abs=1e-12)
+
+
+@pytest.mark.parametrize(
+    "coeffs",
+    [
+        (0.0, 0.3, -0.9, 0.2, 0.5, -0.3),  # interior maximum, quintic terms
+        (0.1, -0.4, 0.9, -0.7, 0.0, 0.0),  # a cubic: two interior extrema
+        (0.0, 1.0, 0.0, 0.0, 0.0, 0.0),  # monotone line
+    ],
+)
+def test_quintic_extrema_of_quintics(coeffs):
+    """With the second derivatives at the ends (a position whose rate is a
+    state: x and v_x, theta and omega), the extrema are those of the quintic
+    Hermite interpolant, which is exact for a quintic (to the Newton steps'
+    residual: 1e-10 of the scale here)."""
+    h = 2.5e-6
+    c = np.asarray(coeffs)
+    q = np.polynomial.Polynomial(c)
+    dq, ddq = q.deriv(), q.deriv(2)
+    hi, lo = engine._hermite_extrema(q(0.0), q(1.0), dq(0.0) / h, dq(1.0) / h, h, ddq(0.0) / h**2, ddq(1.0) / h**2)
+    s = np.linspace(0.0, 1.0, 200001)
+    assert float(hi) == pytest.approx(q(s).max(), abs=1e-10)
+    assert float(lo) == pytest.approx(q(s).min(), abs=1e-10)
 
 
 def test_result_is_json_ready(runs):
