@@ -1,5 +1,6 @@
-"""`jaxrail fit`: fit parameters (K_w, lambda by default) to a current record
-and B-dot arrival times, with Laplace standard errors."""
+"""`jaxrail fit`: fit parameters (K_w, lambda by default) to a current record,
+B-dot arrival times and the recovered armature's front wear, with
+profile-likelihood intervals and optionally NUTS posterior draws."""
 
 from __future__ import annotations
 
@@ -7,47 +8,55 @@ import argparse
 import math
 import sys
 
-from jaxrail.cli._common import add_scenario_args, nonneg_int, positive_float, scenario_from_args
+from jaxrail.cli._common import add_scenario_args, nonneg_int, positive_float, positive_int, scenario_from_args
 
 HELP = """Fit model parameters to diagnostics by Levenberg-Marquardt through the
-simulation (see docs/fitting.md).
+simulation, with profile-likelihood intervals (see docs/fitting.md).
 
 --current: time_s,current_A (or a raw time_s,dIdt_A_per_s Rogowski trace,
 integrated with a pre-trigger baseline); --bdot: position_m,arrival_time_s
-(or raw B-dot traces time_s,<position in m>,..., picked at each pulse's peak).
-Times count from the first trigger. The loss weighs current residuals by
---current-noise and arrival-time residuals by --arrival-noise.
+(or raw B-dot traces time_s,<position in m>,..., picked at each pulse's peak;
+a probe at the muzzle, position L_b, is allowed); --wear (optional):
+corner,wear_depth_m,sigma_m with rows front_right and/or front_left, the
+recovered armature's front wear (the model's W_1, W_2 at the muzzle,
+docs/model.md M7), each with its own sigma. Times count from the first
+trigger. The loss weighs current residuals by --current-noise,
+arrival-time residuals by --arrival-noise and wear residuals by the file's
+sigmas. Without the wear file these diagnostics cannot pin K_w
+(docs/fitting.md); with it they do.
 
-By default the lateral start (x0, theta0), which no diagnostic measures, is
-fitted too as a nuisance with a Gaussian prior centred on the scenario's start
-(sigma --start-sigma); --starts known holds it at the scenario's values, which
-understates the uncertainty of K_w when the start is not known.
+Priors: K_w and lambda log-uniform over [1e-3, 1] and [1e-3, 0.1] s/m
+(--prior NAME=LOW:HIGH overrides). The lateral start (x0, theta0), which no
+diagnostic measures directly, is fitted as a nuisance with a Gaussian prior
+centred on the scenario's start (sigma --start-sigma); --starts known holds it.
+The rear contact stiffness contact.k_r (M4) is held at the scenario's value
+(docs/model.md M9: 2e6 N/m) by default; --kr prior fits it as a nuisance with
+a log-normal prior around the scenario's value (or --kr-prior MEDIAN,SIGMA_LN);
+K_w moves with k_r (d ln K_w / d ln k_r ~ 2 along the valley without wear).
 
-The rear contact stiffness contact.k_r (docs/model.md M4) is in doubt: M9 gives
-1e6 N/m, jaxrail's simulator default is 2e6 (docs/model_notes.md), and a fit
-at the wrong one puts K_w off by a factor ~5. So by default (--kr prior) k_r
-is a nuisance parameter too, with a log-normal prior of median and sigma of
-ln k_r --kr-prior (1e6 N/m, M9's value, and 0.347: 2e6 is 2 sigma away); the
-fit starts at the median and ignores the scenario's k_r. --kr known holds k_r
-at the scenario's value; a k_r given by --set contact.k_r=... or in the
---config file means --kr known unless --kr prior is said. Data that jaxrail
-synth made from an example carry its k_r = 2e6: fit them with --kr known.
-The k_r estimate and its standard error are in the JSON's "nuisance" (with
-x0, theta0 and each prior).
-K_w,lambda,contact.k_r in --params with --kr known fits k_r without a prior.
+Intervals (--intervals, default all fitted parameters): where the profile
+likelihood (the others refitted) rises by 0.5 and 1.92 above the optimum,
+root-found by Brent's method; "identified": false where the 95% interval
+reaches a prior bound (that side reported as the bound).
 
-The loss is nearly flat along a K_w-lambda valley: the fit first scans K_w (--scan) and
-reports the profile-likelihood intervals of K_w beside the Laplace errors. The
-diagnostics do not pin K_w to better than a factor ~1.4-3 (docs/fitting.md).
+--posterior N: NUTS (blackjax) on the same log density, N draws per chain
+(--chains), started and mass-matrix-initialised from the fit; R-hat, ESS and
+divergences from arviz; --posterior-out FILE.nc saves the draws (arviz
+InferenceData, netCDF).
 
---json prints one object: estimates, std_errors (SI, Laplace), std_errors_relative,
-correlation (all of every fitted parameter, nuisance ones included), nuisance
-({name: estimate, std_error, std_error_relative, prior}), kr ("prior" or
-"known"; with k_r not fitted, k_r_held [N/m]: the value used), loss (half
-chi^2 with the priors), chi2, n_data, reduced_chi2, profile_intervals (K_w's
-68% and 95% profile-likelihood intervals; null where the profile stays below
-the level within the scan), scan, iterations, converged, result, wall_time
-[s], and what the options add (profile, refits)."""
+Exit 0 only when the fit converged; 1 when it ran but did not converge
+(Levenberg-Marquardt out of --max-steps, a model launch that misses the
+muzzle), with --json still printing its object; 2 for bad input.
+
+--json prints one object (SI): estimates, intervals_95 and intervals_68
+({name: [lo, hi]}), identified ({name: bool}), std_errors (Laplace, SVD of
+the secant Jacobian; null where infinite), std_errors_relative,
+correlation, priors, nuisance, kr, wear (whether a wear file was used),
+prediction (wear, muzzle_velocity, exit_time at the estimate), loss (half
+chi^2 with the Gaussian priors), chi2, chi2_parts, n_data, reduced_chi2,
+iterations, converged, result, wall_time [s] and wall_times per stage,
+profile (the points computed), and what the options add (posterior,
+refits)."""
 
 
 def _names(text: str) -> list[str]:
@@ -74,49 +83,64 @@ def _positive_pair(form: str, example: str, what: str):
 
 
 _sigma_pair = _positive_pair("X0_MM,THETA0_DEG", "0.1,0.1", "both sigmas")
-_kr_prior = _positive_pair("MEDIAN,SIGMA_LN", "1e6,0.347", "median and sigma")
+_kr_prior = _positive_pair("MEDIAN,SIGMA_LN", "2e6,0.347", "median and sigma")
 
 
-def kr_mode(args) -> str:
-    """--kr, or where not given: "known" if --set or the --config file gives
-    contact.k_r, else "prior"."""
-    if args.kr is not None:
-        return args.kr
-    from jaxrail.scenario.config import parse_override, read_toml
+def _prior(text: str) -> tuple[str, tuple[float, float]]:
+    try:
+        name, rng = text.split("=", 1)
+        lo, hi = (float(v) for v in rng.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected NAME=LOW:HIGH, e.g. K_w=1e-3:1, got {text!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise argparse.ArgumentTypeError(f"expected finite LOW < HIGH, got {text!r}")
+    return name.strip(), (lo, hi)
 
-    tables = [parse_override(s) for s in args.set]
-    if args.config is not None:
-        tables.append(read_toml(args.config))
-    return "known" if any("k_r" in t.get("contact", {}) for t in tables) else "prior"
+
+def _intervals(text: str) -> list[str] | None:
+    if text.strip() == "all":
+        return None
+    if text.strip() == "none":
+        return []
+    return _names(text)
 
 
 def register(sub) -> None:
     p = sub.add_parser(
         "fit",
-        help="fit K_w, lambda (or any parameters) to current and B-dot data",
+        help="fit K_w, lambda (or any parameters) to current, B-dot and wear data",
         description=HELP,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_scenario_args(p, tolerances=False)
     p.add_argument("--current", required=True, metavar="FILE", help="current CSV (time_s,current_A) or raw Rogowski")
     p.add_argument("--bdot", required=True, metavar="FILE", help="arrivals CSV or raw B-dot traces")
+    p.add_argument("--wear", metavar="FILE", help="front wear CSV (corner,wear_depth_m,sigma_m)")
     p.add_argument("--params", type=_names, default=["K_w", "lambda"], metavar="A,B", help="fitted (K_w,lambda)")
+    p.add_argument(
+        "--prior",
+        type=_prior,
+        action="append",
+        default=[],
+        metavar="NAME=LOW:HIGH",
+        help="log-uniform prior range [SI] (K_w=1e-3:1, lambda=1e-3:0.1; repeatable)",
+    )
     p.add_argument("--starts", choices=("prior", "known"), default="prior", help="lateral start: prior (default)/known")
     p.add_argument(
         "--start-sigma", type=_sigma_pair, default=(0.1, 0.1), metavar="X0_MM,THETA0_DEG", help="prior (0.1,0.1)"
     )
     p.add_argument(
         "--kr",
-        choices=("prior", "known"),
-        default=None,
-        help="rear contact stiffness k_r: prior (nuisance; default) or known (default where --set/--config give k_r)",
+        choices=("known", "prior"),
+        default="known",
+        help="rear contact stiffness k_r: known (the scenario's, default) or prior (a nuisance)",
     )
     p.add_argument(
         "--kr-prior",
         type=_kr_prior,
         default=None,
         metavar="MEDIAN,SIGMA_LN",
-        help="log-normal prior of k_r: median [N/m], sigma of ln k_r (1e6,0.347)",
+        help="log-normal prior of k_r with --kr prior: median [N/m], sigma of ln k_r (the scenario's k_r, 0.347)",
     )
     p.add_argument("--current-noise", type=positive_float, default=2e3, metavar="A", help="current sigma [A] (2000)")
     p.add_argument("--arrival-noise", type=positive_float, default=0.5e-6, metavar="S", help="arrival sigma [s] (5e-7)")
@@ -125,83 +149,156 @@ def register(sub) -> None:
     p.add_argument(
         "--scan",
         type=nonneg_int,
-        default=7,
+        default=None,
         metavar="N",
-        help="first fit the others at N values of K_w, x1/7.4 to x7.4 (7; 0: one fit from the scenario's values)",
+        help="first fit the others at N values of K_w, x1/7.4 to x7.4 (default: 7 without --wear, 0 with it)",
+    )
+    p.add_argument(
+        "--intervals",
+        type=_intervals,
+        default=None,
+        metavar="A,B|all|none",
+        help="profile-likelihood intervals of these parameters (all)",
     )
     p.add_argument("--rtol", type=positive_float, default=1e-7, metavar="R", help="solver rtol of the fit (1e-7)")
     p.add_argument("--atol", type=positive_float, default=1e-9, metavar="A", help="solver atol of the fit (1e-9)")
-    p.add_argument("--profile", type=nonneg_int, default=0, metavar="N", help="loss profile along K_w at N values")
+    p.add_argument("--posterior", type=nonneg_int, default=0, metavar="N", help="NUTS: N draws per chain (0: none)")
+    p.add_argument("--chains", type=positive_int, default=4, metavar="C", help="NUTS chains (4)")
+    p.add_argument("--warmup", type=nonneg_int, default=None, metavar="W", help="NUTS step-size warm-up draws (N/2)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="NUTS random seed (0)")
+    p.add_argument("--posterior-out", metavar="FILE.nc", help="write the NUTS draws (arviz InferenceData, netCDF)")
     p.add_argument("--refits", type=nonneg_int, default=0, metavar="N", help="check the errors by N resampled refits")
-    p.add_argument("--plot", metavar="FIT.png", help="draw data, fit and residuals")
+    p.add_argument("--plot", metavar="FIT.png", help="draw data, fit and residuals (and FIT_corner.png: posterior)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout")
     p.set_defaults(run=run)
 
 
+def _stage(progress: bool, text: str) -> None:
+    if progress:
+        print(f"jaxrail fit: {text}", file=sys.stderr, flush=True)
+
+
 def run(args) -> int:
-    from jaxrail.cli._common import print_json
+    import time
+
+    from jaxrail.cli._common import EXIT_FAILED, EXIT_OK, print_json
+    from jaxrail.errors import InputError
     from jaxrail.fitting.diagnostics import load_arrivals, load_current
+    from jaxrail.fitting.wear_file import load_wear
     from jaxrail.physics.constants import DEG
 
     scenario = scenario_from_args(args)
     current = load_current(args.current, drift=args.drift)
     arrivals = load_arrivals(args.bdot)
+    wear = load_wear(args.wear) if args.wear else None
+    if args.posterior_out and not args.posterior:
+        raise InputError("--posterior-out needs --posterior N (N > 0)")
 
     from jaxrail import fitting as fit
+    from jaxrail.fitting.least_squares import progress_enabled
 
-    data = fit.Measurements.from_records(current, arrivals, args.current_noise, args.arrival_noise)
+    data = fit.Measurements.from_records(current, arrivals, args.current_noise, args.arrival_noise, wear)
     problem = fit.make_problem(
         scenario,
         data,
         args.params,
         starts=args.starts,
         start_sigma=(args.start_sigma[0] * 1e-3, args.start_sigma[1] * DEG),
-        k_r=kr_mode(args),
-        k_r_prior=fit.DEFAULT_KR_PRIOR if args.kr_prior is None else args.kr_prior,
+        k_r=args.kr,
+        k_r_prior=(None, fit.DEFAULT_KR_SIGMA) if args.kr_prior is None else args.kr_prior,
+        priors=dict(args.prior),
         rtol=args.rtol,
         atol=args.atol,
     )
     import numpy as np
 
-    scan = tuple(np.linspace(-2.0, 2.0, args.scan)) if args.scan >= 2 else None
-    result = fit.fit(problem, max_steps=args.max_steps, scan=scan)
+    n_scan = (0 if wear is not None else 7) if args.scan is None else args.scan
+    scan = tuple(np.linspace(-2.0, 2.0, n_scan)) if n_scan >= 2 else None
+    progress = progress_enabled()
+    names = problem.names if args.intervals is None else args.intervals
+    for n in names:
+        if n not in problem.names:
+            raise InputError(f"--intervals: {n!r} is not fitted (fitted: {', '.join(problem.names)})")
+    walls = {}
+    t0 = time.perf_counter()
+    _stage(progress, ("scan of K_w, then " if scan else "") + "least squares")
+    kwargs = {"max_steps": args.max_steps, "scan": scan}
+    if names:
+        _stage(progress, f"intervals of {', '.join(names)} (profile likelihood)")
+    result, iv = fit.fit_with_intervals(problem, names=names, fit_kwargs=kwargs, progress=progress)
+    walls["fit_and_intervals"] = time.perf_counter() - t0
     out = result.to_dict()
     out.update(
+        intervals_95=iv["intervals"]["95"],
+        intervals_68=iv["intervals"]["68"],
+        identified=iv["identified"],
+        interval_method="profile likelihood (Wilks), crossings by Brent's method",
+        profile={n: iv["profile"][n] for n in names},
+        profile_evaluations=iv["evaluations"],
+        restarts=iv["restarts"],
+    )
+    out.update(
         starts=args.starts,
-        kr=kr_mode(args),
+        kr=args.kr,
         **({"k_r_held": float(problem.params.contact.k_r)} if "k_r" not in result.names else {}),
+        wear=wear is not None,
         fitted=list(result.names),
         n_current=int(problem.data.current.shape[0]),
         n_probes=int(problem.data.arrivals.shape[0]),
+        n_wear=int(problem.data.wear.shape[0]),
     )
-    if args.profile:
-        if "K_w" not in result.names:
-            from jaxrail.errors import InputError
+    if args.posterior:
+        from jaxrail.fitting.posterior import sample
 
-            raise InputError("--profile runs along K_w, which is not among --params")
-        out["profile"] = fit.profile(problem, result, "K_w", _profile_values(result, args.profile))
+        _stage(progress, f"sampling: NUTS, {args.chains} chains x {args.posterior} draws")
+        t1 = time.perf_counter()
+        post = sample(
+            problem,
+            result,
+            draws=args.posterior,
+            chains=args.chains,
+            warmup=args.warmup,
+            seed=args.seed,
+            progress=progress,
+        )
+        walls["posterior"] = time.perf_counter() - t1
+        out["posterior"] = post.summary()
+        if args.posterior_out:
+            post.to_netcdf(args.posterior_out)
     if args.refits:
         out["refits"] = fit.resampled_refits(problem, result, args.refits, scan=scan)
     if args.plot:
-        fit.plot_fit(problem, result, args.plot, title=scenario.name)
+        fit.plot_fit(problem, result, args.plot, title=scenario.name, intervals=out["intervals_95"])
+        if args.posterior:
+            from jaxrail.fitting.plots import plot_corner
+
+            plot_corner(post, _corner_path(args.plot), truths=None)
+    walls["total"] = time.perf_counter() - t0
+    out["wall_times"] = walls
     if not result.converged:
-        print(f"jaxrail fit: warning: not converged ({result.result})", file=sys.stderr)
+        print(f"jaxrail fit: not converged: {result.result}", file=sys.stderr)
     if args.json:
         print_json(out)
     else:
         print(fit.standard_error_summary(result))
+        for n, (lo, hi) in out["intervals_95"].items():
+            flag = "" if out["identified"][n] else "  (not identified: open to the prior bound)"
+            print(f"{n:<8} 95% interval [{_g(lo)}, {_g(hi)}]{flag}")
         print(
             f"loss {result.loss:.6g}  reduced chi2 {out['reduced_chi2']:.4g}  iterations {result.iterations}  "
-            f"converged {result.converged}  wall {result.wall_time:.1f} s"
+            f"converged {result.converged}  wall {walls['total']:.1f} s"
         )
         if args.plot:
             print(f"figure written to {args.plot}", file=sys.stderr)
-    return 0
+    return EXIT_OK if result.converged else EXIT_FAILED
 
 
-def _profile_values(result, n: int):
-    import numpy as np
+def _g(x) -> str:
+    return "-" if x is None else f"{x:.4g}"
 
-    j = result.names.index("K_w")
-    se = float(np.sqrt(result.covariance[j, j]))
-    return result.estimates["K_w"] * np.exp(np.linspace(-2.5, 2.5, max(n, 2)) * se)
+
+def _corner_path(plot: str) -> str:
+    from pathlib import Path
+
+    p = Path(plot)
+    return str(p.with_name(p.stem + "_corner" + (p.suffix or ".png")))

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from jaxrail.cli import basin, config, ensemble, examples, fit, simulate, synth
+from jaxrail.cli import basin, config, design, ensemble, examples, fit, simulate, synth
 from jaxrail.cli._common import EXIT_BAD_INPUT, enable_compilation_cache
 from jaxrail.errors import InputError
 
@@ -22,6 +22,7 @@ COMMANDS = {
     "basin": basin,
     "fit": fit,
     "synth": synth,
+    "design": design,
 }
 
 

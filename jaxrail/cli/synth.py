@@ -10,8 +10,10 @@ from jaxrail.cli._common import add_scenario_args, positive_float, positive_int,
 HELP = """Write synthetic diagnostics of one launch, for fits against known truth.
 
 Files in --out: current.csv (time_s,current_A), bdot.csv
-(position_m,arrival_time_s), truth.json (the scenario, noise, seed and the
-true K_w, lambda, x0, theta0); with --raw also rogowski_raw.csv
+(position_m,arrival_time_s), for a scenario with wear on wear.csv
+(corner,wear_depth_m,sigma_m: the front wear W_1, W_2 at the muzzle, M7,
+with noise --wear-sigma), truth.json (the scenario, noise, seed and the
+true K_w, lambda, x0, theta0, k_r, wear); with --raw also rogowski_raw.csv
 (time_s,dIdt_A_per_s, with a pre-trigger baseline and an integrator offset)
 and bdot_raw.csv (time_s,<position in m>,... probe voltages). Arrival = the
 time the mass centre reaches the probe (y = position, docs/model.md M1). The noise
@@ -28,6 +30,24 @@ def nonneg_float(text: str) -> float:
     return v
 
 
+def positions(text: str) -> list[float]:
+    """Probe positions [m]: START:STOP:STEP (STOP included) or a list A,B,..."""
+    try:
+        if ":" in text:
+            a, b, h = (float(v) for v in text.split(":"))
+            if not (h > 0 and b >= a):
+                raise ValueError
+            n = int(round((b - a) / h))
+            values = [a + k * h for k in range(n + 1) if a + k * h <= b * (1 + 1e-12)]
+        else:
+            values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected START:STOP:STEP or A,B,... in m, got {text!r}") from None
+    if not values or any(not v > 0 for v in values):
+        raise argparse.ArgumentTypeError(f"probe positions must be positive, got {text!r}")
+    return values
+
+
 def register(sub) -> None:
     p = sub.add_parser(
         "synth",
@@ -42,6 +62,16 @@ def register(sub) -> None:
         "--arrival-noise", type=nonneg_float, default=0.5e-6, metavar="S", help="arrival noise sigma [s] (0.5e-6)"
     )
     p.add_argument("--probes", type=positive_int, default=12, metavar="N", help="probes at L_b (k - 1/2)/N (12)")
+    p.add_argument(
+        "--positions",
+        type=positions,
+        default=None,
+        metavar="A:B:H",
+        help="probe positions [m], START:STOP:STEP or A,B,... (instead of --probes; L_b itself allowed)",
+    )
+    p.add_argument(
+        "--wear-sigma", type=positive_float, default=10e-6, metavar="M", help="wear measurement sigma [m] (10e-6)"
+    )
     p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (0)")
     p.add_argument("--dt", type=positive_float, default=1e-6, metavar="S", help="current sampling interval [s] (1e-6)")
     p.add_argument("--raw", action="store_true", help="also write the raw Rogowski and B-dot traces")
@@ -61,7 +91,9 @@ def run(args) -> int:
             current_noise=args.current_noise,
             arrival_noise=args.arrival_noise,
             n_probes=args.probes,
+            positions=args.positions,
             seed=args.seed,
+            wear_sigma=args.wear_sigma,
             dt=args.dt,
             raw=args.raw,
         )

@@ -9,39 +9,39 @@ from collections.abc import Sequence
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrail.fitting.least_squares import FitResult, _profile_points, fit
+from jaxrail.fitting.least_squares import FitResult, fit, held_fit
 from jaxrail.fitting.problem import Problem, predict_jit
-from jaxrail.fitting.uncertainty import PROFILE_LEVELS, profile_interval
 from jaxrail.solve.results import ResultCode
 
 
 def profile(problem: Problem, result: FitResult, name: str = "K_w", values=None, *, max_steps: int = 40) -> dict:
-    """The loss profile along one parameter: at each value [SI] the other
-    parameters are refitted (warm-started from the neighbour). Returns values,
-    the profile loss minus the optimum's, the Laplace quadratic
-    1/2 ((theta - theta_hat)/se)^2 beside it (theta in the parameter's fit
-    space) and the profile's 68% and 95% intervals."""
+    """The loss profile along one parameter on a grid (for figures; the
+    intervals are root-found, `jaxrail.fitting.intervals`): at each value [SI]
+    the other parameters are refitted, warm-started from the neighbour.
+    Returns values, the profile loss minus the optimum's, and the Laplace
+    quadratic 1/2 ((phi - phi_hat)/se)^2 beside it (phi in the parameter's
+    fit space)."""
     j = result.names.index(name)
     ref = problem.refs[j]
     se = float(np.sqrt(result.covariance[j, j]))
     if values is None:
-        values = np.asarray(problem.values(jnp.asarray(result.theta)))[j] * np.exp(np.linspace(-2.5, 2.5, 11) * se)
+        values = np.asarray(problem.values(jnp.asarray(result.phi)))[j] * np.exp(np.linspace(-2.5, 2.5, 11) * se)
     values = np.sort(np.asarray(values, dtype=float))
-    rest = np.delete(result.theta, j)
-    pts = _profile_points(problem, name, values, rest, result.estimates[name], max_steps, progress=True)
     ref_value = float(problem.reference[j])
     t_val = np.log(values / ref_value) if ref.log else (values - ref_value) / ref.scale
-    delta = pts["loss"] - result.loss
+    loss, others = np.full(len(values), np.nan), np.zeros((len(values), len(result.phi)))
+    order = np.argsort(np.abs(t_val - result.phi[j]))
+    warm = {-1: result.phi, 1: result.phi}
+    for k in order:
+        side = 1 if t_val[k] >= result.phi[j] else -1
+        phi, loss[k], *_ = held_fit(problem, warm[side], {name: float(t_val[k])}, max_steps=max_steps)
+        warm[side], others[k] = phi, phi
     return {
         "name": name,
         "values": values.tolist(),
-        "delta_loss": delta.tolist(),
-        "laplace": (0.5 * ((t_val - result.theta[j]) / se) ** 2).tolist(),
-        "others": {n: pts["others"][:, i].tolist() for i, n in enumerate(n for n in result.names if n != name)},
-        "intervals": {
-            key: dict(zip(("low", "high"), profile_interval(values, delta - min(0.0, np.nanmin(delta)), level)))
-            for key, level in PROFILE_LEVELS.items()
-        },
+        "delta_loss": (loss - result.loss).tolist(),
+        "laplace": (0.5 * ((t_val - result.phi[j]) / se) ** 2).tolist(),
+        "others": {n: others[:, i].tolist() for i, n in enumerate(result.names) if n != name},
     }
 
 
@@ -62,13 +62,13 @@ def resampled_refits(
     problem) the replicate's true start and k_r are drawn from their priors
     too, which is what the posterior standard errors describe. `scan` as in `fit` (use the same
     as the fit being checked: the refits repeat its estimator). Returns per parameter the mean and
-    standard deviation of (refit - truth) in fit space and their ratio to the
+    standard deviation of (refit - truth) in fit space (phi) and their ratio to the
     Laplace standard error."""
     import tqdm
 
     rng = np.random.default_rng(seed)
     d = problem.data
-    truth0 = np.asarray(result.theta, dtype=float)
+    truth0 = np.asarray(result.phi, dtype=float)
     prior = np.asarray(problem.prior_weight) > 0
     errors = []
     for _ in tqdm.tqdm(range(n), desc="refits", leave=False):
@@ -87,7 +87,7 @@ def resampled_refits(
         )
         r = fit(problem.with_data(data), truth0, max_steps=max_steps, progress=False, uncertainty="none", scan=scan)
         if r.converged:
-            errors.append(r.theta - truth)
+            errors.append(r.phi - truth)
     errors = np.array(errors).reshape(-1, len(truth0))
     se = np.sqrt(np.diag(result.covariance))
     se_local = np.sqrt(np.diag(result.covariance_local))

@@ -1,17 +1,23 @@
 """The least-squares fit to diagnostics: Levenberg-Marquardt (optimistix) on
 the whitened residuals of `jaxrail.fitting.problem`, with a forward-mode
-Jacobian (diffrax.ForwardMode), after a scan along K_w (the loss is nearly
-flat and rough along a K_w-lambda valley); standard errors and correlations
-from the Gauss-Newton (Laplace) approximation at the optimum
-(`jaxrail.fitting.uncertainty`), and K_w's profile-likelihood intervals from
-the scan. See docs/fitting.md for the identifiability study behind these
-defaults.
+Jacobian (diffrax.ForwardMode), optionally after a scan along K_w (without
+the wear diagnostic the loss is nearly flat and rough along a K_w-lambda
+valley); standard errors and correlations from the Gauss-Newton (Laplace)
+approximation at the optimum (`jaxrail.fitting.uncertainty`, SVD). The
+intervals are profile-likelihood ones (`jaxrail.fitting.intervals`).
+
+Every Levenberg-Marquardt solve here, the fit of all parameters, the scan's
+and the profiles' fits with one parameter held, goes through one compiled
+function (`_least_squares`): a held parameter is a mask and a value, not a
+smaller problem, so the fit compiles once. See docs/fitting.md.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import sys
 import time
 from collections.abc import Sequence
 
@@ -24,10 +30,17 @@ import optimistix as optx
 
 from jaxrail.fitting.measurement import Prediction
 from jaxrail.fitting.problem import Problem, predict_jit, residuals
-from jaxrail.fitting.uncertainty import PROFILE_LEVELS, laplace, profile_interval
+from jaxrail.fitting.uncertainty import laplace
 from jaxrail.solve.results import ResultCode
 
 DEFAULT_SCAN = tuple(np.linspace(-2.0, 2.0, 7))  # log offsets of K_w for the scan: x0.14 .. x7.4
+
+
+def progress_enabled() -> bool:
+    """Progress on stderr only for a terminal, and not when TQDM_DISABLE is set."""
+    if os.environ.get("TQDM_DISABLE", "").strip() not in ("", "0"):
+        return False
+    return bool(getattr(sys.stderr, "isatty", lambda: False)())
 
 
 class _Progress:
@@ -46,31 +59,67 @@ def _verbose(**kwargs):
     jax.debug.callback(_progress_update, kwargs["num_steps"][1], kwargs["loss_last_accepted_step"][1])
 
 
-def _residuals_aux(theta, problem):
-    return residuals(theta, problem, diffrax.ForwardMode())
+def _residuals_held(phi, args):
+    problem, held, value = args
+    return residuals(jnp.where(held, value, phi), problem, diffrax.ForwardMode())
 
 
 @eqx.filter_jit
-def _least_squares(problem: Problem, theta0, solver, max_steps: int):
-    return optx.least_squares(
-        _residuals_aux, solver, theta0, args=problem, max_steps=max_steps, throw=False, options={"jac": "fwd"}
+def _least_squares(problem: Problem, phi0, held, value, solver, max_steps: int):
+    """Levenberg-Marquardt over phi with the entries `held` (a boolean mask)
+    kept at `value` (their columns of the Jacobian are zero)."""
+    args = (problem, held, value)
+    phi0 = jnp.where(held, value, phi0)
+    sol = optx.least_squares(
+        _residuals_held, solver, phi0, args=args, max_steps=max_steps, throw=False, options={"jac": "fwd"}
     )
+    phi = jnp.where(held, value, sol.value)
+    r = residuals(phi, problem, diffrax.ForwardMode())
+    return phi, sol.result, sol.stats["num_steps"], 0.5 * jnp.sum(r**2)
+
+
+def _solver(rtol: float, atol: float):
+    # the same solver with or without a bar, so that both share one compilation
+    return optx.LevenbergMarquardt(rtol=rtol, atol=atol, verbose=_verbose)
+
+
+def held_fit(problem: Problem, phi0, held: dict, *, max_steps: int = 40, rtol: float = 1e-4, atol: float = 1e-4):
+    """The fit of the other parameters with those of `held` ({name: phi})
+    held: (phi, loss, converged, steps, reason); reason "converged",
+    "max_steps" (optimistix's nonlinear_max_steps_reached) or "failed". The
+    compiled solve is the fit's own."""
+    mask = np.zeros(len(problem.refs), dtype=bool)
+    value = np.zeros(len(problem.refs))
+    for name, v in held.items():
+        j = problem.names.index(name)
+        mask[j], value[j] = True, v
+    phi, result, steps, loss = _least_squares(
+        problem,
+        jnp.asarray(phi0, dtype=jnp.float64),
+        jnp.asarray(mask),
+        jnp.asarray(value),
+        _solver(rtol, atol),
+        max_steps,
+    )
+    ok = bool(result == optx.RESULTS.successful)
+    reason = "converged" if ok else "max_steps" if result == optx.RESULTS.nonlinear_max_steps_reached else "failed"
+    return np.asarray(phi), float(loss), ok, int(steps), reason
 
 
 @dataclasses.dataclass
 class FitResult:
     """A fit: estimates [SI], Laplace standard errors [SI] and relative (log-space)
     ones (secant Jacobian; the local autodiff ones beside them), correlation,
-    loss (half chi^2 incl. priors), chi2 of the data alone, the Jacobian of
-    whitened residuals at the optimum and the prediction there."""
+    loss (half chi^2 incl. the Gaussian priors), chi2 of the data alone, the
+    Jacobian of whitened residuals at the optimum and the prediction there."""
 
     names: tuple[str, ...]
-    theta: np.ndarray
+    phi: np.ndarray
     estimates: dict
     std_errors: dict
     std_errors_log: dict
     std_errors_local: dict  # relative, from the local (autodiff) Jacobian
-    covariance: np.ndarray  # in theta units
+    covariance: np.ndarray  # in phi units
     covariance_local: np.ndarray
     correlation: dict
     loss: float
@@ -83,8 +132,10 @@ class FitResult:
     jacobian: np.ndarray
     prediction: Prediction
     masked_current: int
-    scan: dict | None = None  # the profile scan and its intervals (fit(scan=...))
-    priors: dict = dataclasses.field(default_factory=dict)  # Problem.prior() of the nuisance parameters
+    scan: dict | None = None  # the profile scan along K_w (fit(scan=...))
+    priors: dict = dataclasses.field(default_factory=dict)  # Problem.prior() of every parameter
+    chi2_parts: dict = dataclasses.field(default_factory=dict)  # chi2 of each diagnostic
+    at_bound: list = dataclasses.field(default_factory=list)  # parameters held at a prior bound (intervals)
 
     def to_dict(self) -> dict:
         """JSON-ready summary (the `jaxrail fit --json` keys)."""
@@ -97,8 +148,10 @@ class FitResult:
             "correlation": self.correlation,
             "loss": self.loss,
             "chi2": self.chi2,
+            "chi2_parts": self.chi2_parts,
             "n_data": self.n_data,
             "reduced_chi2": self.chi2 / max(dof, 1),
+            "priors": self.priors,
             "nuisance": {
                 n: {
                     "estimate": self.estimates[n],
@@ -107,8 +160,15 @@ class FitResult:
                     "prior": prior,
                 }
                 for n, prior in self.priors.items()
+                if prior["kind"] in ("normal", "log_normal")
             },
-            **({"profile_intervals": self.scan["intervals"], "scan": self.scan["points"]} if self.scan else {}),
+            "prediction": {
+                "wear": {"front_right": float(self.prediction.wear[0]), "front_left": float(self.prediction.wear[1])},
+                "muzzle_velocity": float(self.prediction.muzzle_velocity),
+                "exit_time": float(self.prediction.exit_time),
+            },
+            **({"scan": self.scan["points"]} if self.scan else {}),
+            "at_prior_bound": list(self.at_bound),
             "iterations": self.iterations,
             "converged": self.converged,
             "result": self.result,
@@ -118,80 +178,102 @@ class FitResult:
 
 def fit(
     problem: Problem,
-    theta0=None,
+    phi0=None,
     *,
     max_steps: int = 60,
     rtol: float = 1e-4,
     atol: float = 1e-4,
-    progress: bool = True,
+    progress: bool = False,
     uncertainty: str = "secant",
-    scan: Sequence[float] | None = DEFAULT_SCAN,
+    scan: Sequence[float] | None = None,
     scan_param: str = "K_w",
 ) -> FitResult:
-    """Fit `problem` by Levenberg-Marquardt from theta0 (default 0: the
-    scenario's values); rtol/atol: optimistix's Cauchy termination on theta
-    and the whitened residuals. A tqdm bar on stderr counts the steps.
+    """Fit `problem` by Levenberg-Marquardt from phi0 (default 0: the
+    scenario's values); rtol/atol: optimistix's Cauchy termination on phi
+    and the whitened residuals. progress: a tqdm bar on stderr per stage.
     uncertainty: the Laplace covariance's Jacobian, "secant" or "local" (see
     `laplace`), or "none" (no covariance: NaN standard errors, for refits).
-    scan: offsets in fit space of `scan_param` (default DEFAULT_SCAN: log K_w
-    from x1/7.4 to x7.4; None: no scan) at which the other parameters are
-    fitted first (a profile); the fit of all then starts from the best. The loss is
-    nearly flat and rough along the K_w-lambda valley, so a fit from one
-    starting point can stop in a local minimum far from the global one
-    (docs/fitting.md). The scan also gives profile intervals (FitResult.scan).
+    scan: offsets in fit space of `scan_param` (e.g. DEFAULT_SCAN: log K_w
+    from x1/7.4 to x7.4; None, the default: no scan) at which the other
+    parameters are fitted first (a profile); the fit of all then starts from
+    the best. Without the wear diagnostic the loss is nearly flat and rough
+    along the K_w-lambda valley, so a fit from one starting point can stop in
+    a local minimum far from the global one (docs/fitting.md).
+    Converged means optimistix's termination test passed (not
+    `nonlinear_max_steps_reached`) and the model launch at the estimate
+    reaches the muzzle.
     """
     import tqdm
 
     t0 = time.perf_counter()
-    theta0 = jnp.zeros(len(problem.refs)) if theta0 is None else jnp.asarray(theta0, dtype=jnp.float64)
+    phi0 = np.zeros(len(problem.refs)) if phi0 is None else np.asarray(phi0, dtype=float)
     scanned = None
     if scan is not None and scan_param in problem.names:
         j = problem.names.index(scan_param)
-        values = _value_at(problem, j, np.asarray(scan, dtype=float))
-        centre = float(_value_at(problem, j, np.asarray(theta0)[j]))
-        scanned = _profile_points(
-            problem, scan_param, values, np.delete(np.asarray(theta0), j), centre, max_steps, progress
-        )
-        best = int(np.nanargmin(scanned["loss"]))
-        theta0 = jnp.asarray(np.insert(scanned["others"][best], j, np.asarray(scan, dtype=float)[best]))
-    # the same solver with or without a bar, so that both share one compilation
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, verbose=_verbose)
-    bar = tqdm.tqdm(total=max_steps, desc="fit", unit="step", leave=False, disable=not progress)
+        offsets = np.asarray(scan, dtype=float)
+        losses, others = np.full(offsets.shape, np.nan), np.zeros((len(offsets), len(phi0)))
+        order = np.argsort(np.abs(offsets - phi0[j]))
+        warm = {-1: phi0, 1: phi0}
+        for n, k in enumerate(tqdm.tqdm(order, desc=f"scan {scan_param}", leave=False, disable=not progress)):
+            side = 1 if offsets[k] >= phi0[j] else -1
+            ph, ls, *_ = held_fit(problem, warm[side], {scan_param: offsets[k]}, max_steps=max_steps)
+            for s in (side, -side) if n == 0 else (side,):
+                warm[s] = ph
+            losses[k], others[k] = ls, ph
+        best = int(np.nanargmin(losses))
+        phi0 = others[best]
+        values = np.asarray(problem.values(jnp.asarray(others)))[:, j] if len(others) else np.zeros(0)
+        scanned = {"name": scan_param, "values": values, "loss": losses}
+    bar = tqdm.tqdm(total=max_steps, desc="least squares", unit="step", leave=False, disable=not progress)
     _Progress.bar = bar
     try:
-        sol = _least_squares(problem, theta0, solver, max_steps)
-        theta = np.asarray(sol.value)
+        phi, final_loss, ok, steps, reason = held_fit(problem, phi0, {}, max_steps=max_steps, rtol=rtol, atol=atol)
     finally:
         _Progress.bar = None
         bar.close()
-    converged = bool(sol.result == optx.RESULTS.successful)
+    result = _fit_result(problem, phi, final_loss, reason, steps, uncertainty)
+    result.wall_time = time.perf_counter() - t0
+    if scanned is not None:
+        values = np.append(scanned["values"], result.estimates[scan_param])
+        loss = np.append(scanned["loss"], result.loss)
+        order = np.argsort(values)
+        delta = loss[order] - result.loss
+        result.scan = {"points": {"name": scan_param, "values": values[order].tolist(), "delta_loss": delta.tolist()}}
+    return result
+
+
+def _fit_result(problem: Problem, phi, final_loss: float, reason: str, steps: int, uncertainty: str) -> FitResult:
+    p = len(phi)
     if uncertainty == "none":
-        J, cov = np.zeros((1, len(theta))), np.full((len(theta),) * 2, np.nan)
+        J, cov = np.zeros((1, p)), np.full((p, p), np.nan)
         local = cov
     else:
-        J, cov, local = laplace(problem, theta, uncertainty)
-    pred = predict_jit(problem, jnp.asarray(theta))
-    r = np.asarray(residuals(jnp.asarray(theta), problem))
-    n_i, n_t = problem.data.current.shape[0], problem.data.arrivals.shape[0]
-    values = np.asarray(problem.values(jnp.asarray(theta)))
-    se_theta = np.sqrt(np.diag(cov))
-    se = [v * s if ref.log else ref.scale * s for v, s, ref in zip(values, se_theta, problem.refs)]
+        J, cov, local = laplace(problem, phi, uncertainty)
+    pred = predict_jit(problem, jnp.asarray(phi))
+    r = np.asarray(residuals(jnp.asarray(phi), problem))
+    d = problem.data
+    n_i, n_t, n_w = d.current.shape[0], d.arrivals.shape[0], d.wear.shape[0]
+    values = np.asarray(problem.values(jnp.asarray(phi)))
+    se_phi = np.sqrt(np.diag(cov))
+    se = [v * s if ref.log else ref.scale * s for v, s, ref in zip(values, se_phi, problem.refs)]
 
-    def relative(se_th):
-        return [s if ref.log else s * ref.scale / max(abs(v), 1e-300) for v, s, ref in zip(values, se_th, problem.refs)]
+    def relative(se_ph):
+        return [s if ref.log else s * ref.scale / max(abs(v), 1e-300) for v, s, ref in zip(values, se_ph, problem.refs)]
 
-    rel, rel_local = relative(se_theta), relative(np.sqrt(np.diag(local)))
-    final_loss = float(0.5 * np.sum(r**2))
-    if scanned is not None:
-        scanned = _scan_summary(problem, scan_param, scanned, theta, final_loss)
-    corr = cov / np.outer(se_theta, se_theta)
+    rel, rel_local = relative(se_phi), relative(np.sqrt(np.diag(local)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(se_phi, se_phi)
     np.fill_diagonal(corr, 1.0)  # exactly, not 1 - 1e-16
     names = problem.names
-    if int(pred.result) != ResultCode.MUZZLE:
-        converged = False
+    converged = reason == "converged" and int(pred.result) == ResultCode.MUZZLE
+    parts = {
+        "current": float(np.sum(r[:n_i] ** 2)),
+        "arrivals": float(np.sum(r[n_i : n_i + n_t] ** 2)),
+        **({"wear": float(np.sum(r[n_i + n_t : n_i + n_t + n_w] ** 2))} if n_w else {}),
+    }
     return FitResult(
         names=names,
-        theta=theta,
+        phi=np.asarray(phi),
         estimates={n: float(v) for n, v in zip(names, values)},
         std_errors={n: float(s) for n, s in zip(names, se)},
         std_errors_log={n: float(s) for n, s in zip(names, rel)},
@@ -199,72 +281,27 @@ def fit(
         covariance=cov,
         covariance_local=local,
         correlation={a: {b: float(corr[i, j]) for j, b in enumerate(names)} for i, a in enumerate(names)},
-        loss=final_loss,
-        chi2=float(np.sum(r[: n_i + n_t] ** 2)),
-        n_data=int(n_i + n_t),
-        iterations=int(sol.stats["num_steps"]),
+        loss=float(final_loss),
+        chi2=float(np.sum(r[: n_i + n_t + n_w] ** 2)),
+        n_data=int(n_i + n_t + n_w),
+        iterations=int(steps),
         converged=converged,
-        result="converged" if converged else _result_text(sol.result, pred),
-        wall_time=time.perf_counter() - t0,
+        result="converged" if converged else _result_text(reason, pred),
+        wall_time=0.0,
         jacobian=J,
         prediction=pred,
         masked_current=int(np.sum(~np.isfinite(np.asarray(pred.current)))),
-        scan=scanned,
         priors=problem.prior(),
+        chi2_parts=parts,
     )
 
 
-def _result_text(result, pred) -> str:
+def _result_text(reason: str, pred) -> str:
     if int(pred.result) != ResultCode.MUZZLE:
         return f"model launch at the estimate: {ResultCode(int(pred.result)).label}"
-    if result == optx.RESULTS.max_steps_reached:
-        return "max_steps reached"
-    return "failed"
-
-
-def _value_at(problem: Problem, j: int, theta_j: np.ndarray) -> np.ndarray:
-    ref, value = problem.refs[j], float(problem.reference[j])
-    return value * np.exp(theta_j) if ref.log else value + ref.scale * theta_j
-
-
-def _profile_points(problem: Problem, name: str, values, rest0, centre: float, max_steps: int, progress=False) -> dict:
-    """Fits of the other parameters (from rest0, theta units) at each value
-    [SI] of `name`, in order of distance from `centre`, each side
-    warm-started from its previous point."""
-    import tqdm
-
-    values = np.asarray(values, dtype=float)
-    log = problem.refs[problem.names.index(name)].log
-    distance = np.abs(np.log(values / centre)) if log else np.abs(values - centre)
-    loss = np.full(values.shape, np.nan)
-    others = np.full((len(values), len(rest0)), np.nan)
-    warm = {-1: np.asarray(rest0), 1: np.asarray(rest0)}
-    for n, k in enumerate(tqdm.tqdm(np.argsort(distance), desc=f"profile {name}", leave=False, disable=not progress)):
-        side = 1 if values[k] >= centre else -1
-        sub = problem.fix(name, float(values[k]))
-        r = fit(sub, warm[side], max_steps=max_steps, progress=False, uncertainty="none", scan=None)
-        for s in (side, -side) if n == 0 else (side,):
-            warm[s] = r.theta
-        loss[k] = r.loss
-        others[k] = r.theta
-    return {"values": values, "loss": loss, "others": others}
-
-
-def _scan_summary(problem: Problem, name: str, scanned: dict, theta, final_loss: float) -> dict:
-    j = problem.names.index(name)
-    values = np.append(scanned["values"], float(np.asarray(problem.values(jnp.asarray(theta)))[j]))
-    loss = np.append(scanned["loss"], final_loss)
-    order = np.argsort(values)
-    values, delta = values[order], loss[order] - np.nanmin(loss)
-    intervals = {}
-    for key, level in PROFILE_LEVELS.items():
-        lo, hi = profile_interval(values, delta, level)
-        intervals[key] = {"low": lo, "high": hi}
-    return {
-        "name": name,
-        "intervals": {name: intervals},
-        "points": {"name": name, "values": values.tolist(), "delta_loss": delta.tolist()},
-    }
+    if reason == "max_steps":  # optimistix: nonlinear_max_steps_reached
+        return "did not converge: Levenberg-Marquardt ran out of steps (--max-steps)"
+    return "did not converge: Levenberg-Marquardt failed"
 
 
 def standard_error_summary(result: FitResult) -> str:

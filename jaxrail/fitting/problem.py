@@ -1,19 +1,27 @@
 """The fitting problem: which parameters are fitted and how (`ParamRef`), the
-data (`Measurements`), the priors of the nuisance parameters, and the
-whitened residuals and loss.
+data (`Measurements`), the priors, and the whitened residuals and loss.
 
 The loss is half the sum of squared whitened residuals (a negative
-log-likelihood for independent Gaussian noise of the stated sizes, plus a
-Gaussian prior on any nuisance parameter):
+log-likelihood for independent Gaussian noise of the stated sizes, plus the
+negative log density of the priors):
 
-    loss = 1/2 [ sum_j ((i(t_j) - I_j) / sigma_I)^2
-               + sum_m ((t*(p_m) - T_m) / sigma_t)^2
-               + sum_k ((u_k - mu_k) / s_k)^2 ]   (prior terms only)
+    loss = 1/2 [ sum_j ((i(t_j) - I_j) / sigma_I)^2                 current (M2)
+               + sum_m ((t*(p_m) - T_m) / sigma_t)^2                arrivals (M1, M6)
+               + sum_c ((W_c - D_c) / sigma_c)^2                    front wear at the muzzle (M7)
+               + sum_k ((phi_k - mu_k) w_k)^2 ]                     Gaussian priors (nuisance)
 
-Parameters are fitted in log space (u = log(value / reference)) when they
-are positive, in scaled linear space (u = (value - reference) / scale) when
-they can be any sign (the lateral start x0, theta0). `u` is the fit's
-parameter vector ("theta" in older code; theta is the armature's rotation).
+phi is the fit's parameter vector, its "fit-space coordinates" (theta is the
+armature's rotation, M1; u the capacitor voltages, M2): phi = log(value /
+reference) for positive parameters, phi = (value - reference) / scale for
+those of any sign (the lateral start x0, theta0).
+
+Priors (docs/fitting.md, "Priors"): the parameters of interest, K_w (M7) and
+lambda (M5), have log-uniform priors over a stated range (`DEFAULT_PRIORS`,
+overridable): flat in phi inside the range, so they add nothing to the loss
+there, and bound the intervals (an interval that does not close inside the
+range is "not identified"). The nuisance parameters have Gaussian priors in
+phi: the lateral start N(scenario's start, 0.1 mm / 0.1 deg), and k_r
+(M4, when `k_r="prior"`) log-normal around the scenario's value.
 """
 
 from __future__ import annotations
@@ -43,14 +51,18 @@ NUISANCE_STARTS = ("x0", "theta0")
 DEFAULT_START_SIGMA = (0.1e-3, 0.1 * DEG)  # prior sigma of (x0 [m], theta0 [rad])
 
 
-NUISANCE_KR = "contact.k_r"  # rear contact stiffness (M4): M9 says 1e6 N/m, jaxrail's default is 2e6
+NUISANCE_KR = "contact.k_r"  # rear contact stiffness (M4); docs/model.md M9: 2e6 N/m
 
 
-# log-normal prior of k_r: median [N/m] and sigma of ln k_r. The median is
-# docs/model.md M9's 1e6 (the specification, and the k_r of data made from it); the
-# sigma (ln 2 / 2 = 0.347) puts jaxrail's simulator default 2e6, the reference
-# arm's geometric value (docs/model_notes.md), 2 sigma away
-DEFAULT_KR_PRIOR = (1e6, 0.5 * math.log(2.0))
+# sigma of ln k_r of its log-normal prior (k_r="prior"; median: the scenario's
+# k_r unless given): ln 2 / 2, so a factor 2 is 2 sigma
+DEFAULT_KR_SIGMA = 0.5 * math.log(2.0)
+
+
+# log-uniform priors [SI] of the parameters of interest: each range holds the
+# values the docs consider (K_w 0.01-0.1, lambda 0.006-0.02 s/m) with a factor
+# of 10 (K_w) and 5-6 (lambda) to spare on either side
+DEFAULT_PRIORS = {"K_w": (1e-3, 1.0), "lambda": (1e-3, 0.1)}
 
 
 CURRENT_WINDOW = 0.98  # current samples up to this fraction of the last measured arrival
@@ -61,8 +73,8 @@ class ParamRef:
     """One fitted parameter: its config section and key, the attribute of the
     Params (or Start) module that holds it, and how it is fitted.
 
-    log: theta = log(value / reference); else theta = (value - reference) / scale.
-    scale: SI units of one theta unit for a linear parameter (1 for log ones).
+    log: phi = log(value / reference); else phi = (value - reference) / scale.
+    scale: SI units of one phi unit for a linear parameter (1 for log ones).
     """
 
     name: str
@@ -144,11 +156,14 @@ def current_values(params: Params, start: Start, refs: Sequence[ParamRef]) -> np
 class Problem(eqx.Module):
     """A least-squares problem: base parameters, data, fitted parameters and priors.
 
-    theta (one entry per ref) maps to values by ParamRef; theta = 0 is
+    phi (one entry per ref) maps to values by ParamRef; phi = 0 is
     `reference` [SI]. prior_mean / prior_weight: a Gaussian prior
-    ((theta - prior_mean) * prior_weight)^2 / 2 in theta units (weight 0: none;
-    for a log parameter a log-normal prior of its value). The parameters with
-    a prior are the nuisance parameters (`nuisance`).
+    ((phi - prior_mean) * prior_weight)^2 / 2 in phi units (weight 0: none;
+    for a log parameter a log-normal prior of its value); the parameters with
+    one are the nuisance parameters (`nuisance`). lower / upper [phi]: the
+    range of a uniform prior in phi (log-uniform in the value for a log
+    parameter), +-inf where none; a parameter with neither has a flat,
+    improper prior.
     """
 
     params: Params
@@ -157,6 +172,8 @@ class Problem(eqx.Module):
     reference: Float[Array, " p"]
     prior_mean: Float[Array, " p"]
     prior_weight: Float[Array, " p"]
+    lower: Float[Array, " p"]
+    upper: Float[Array, " p"]
     refs: tuple[ParamRef, ...] = eqx.field(static=True)
     rtol: float = eqx.field(static=True, default=FIT_RTOL)
     atol: float = eqx.field(static=True, default=FIT_ATOL)
@@ -169,40 +186,48 @@ class Problem(eqx.Module):
 
     @property
     def nuisance(self) -> tuple[str, ...]:
-        """Names of the parameters fitted with a prior (the start, k_r)."""
+        """Names of the parameters fitted with a Gaussian prior (the start, k_r)."""
         return tuple(r.name for r, w in zip(self.refs, np.asarray(self.prior_weight)) if w > 0)
 
     def prior(self) -> dict:
-        """Each nuisance parameter's prior in SI: {name: {"centre", "sigma"}} for
-        a linear one (Gaussian), {name: {"median", "sigma_log"}} for a log one
-        (log-normal: sigma of the natural log of the value)."""
+        """Each parameter's prior in SI: {"kind": "normal", "centre", "sigma"}
+        for a linear one with a Gaussian prior, {"kind": "log_normal",
+        "median", "sigma_log"} for a log one (sigma of the natural log),
+        {"kind": "log_uniform" | "uniform", "low", "high"} for a bounded one,
+        {"kind": "flat"} where none (improper)."""
         out = {}
+        lo, hi = self.values(self.lower), self.values(self.upper)
         for j, r in enumerate(self.refs):
             w = float(self.prior_weight[j])
             if w > 0:
                 centre = float(self.values(self.prior_mean)[j])
                 if r.log:
-                    out[r.name] = {"median": centre, "sigma_log": 1.0 / w}
+                    out[r.name] = {"kind": "log_normal", "median": centre, "sigma_log": 1.0 / w}
                 else:
-                    out[r.name] = {"centre": centre, "sigma": r.scale / w}
+                    out[r.name] = {"kind": "normal", "centre": centre, "sigma": r.scale / w}
+            elif np.isfinite(float(self.lower[j])) and np.isfinite(float(self.upper[j])):
+                kind = "log_uniform" if r.log else "uniform"
+                out[r.name] = {"kind": kind, "low": float(lo[j]), "high": float(hi[j])}
+            else:
+                out[r.name] = {"kind": "flat"}
         return out
 
-    def values(self, theta) -> Array:
-        """SI values of the parameters at theta."""
+    def values(self, phi) -> Array:
+        """SI values of the parameters at phi."""
         log = jnp.array([r.log for r in self.refs], dtype=bool)
         scale = jnp.array([r.scale for r in self.refs])
-        return jnp.where(log, self.reference * jnp.exp(theta), self.reference + scale * theta)
+        return jnp.where(log, self.reference * jnp.exp(phi), self.reference + scale * phi)
 
-    def theta(self, values) -> Array:
-        """theta of SI values (the inverse of `values`)."""
+    def phi(self, values) -> Array:
+        """phi of SI values (the inverse of `values`)."""
         values = jnp.asarray(values, dtype=jnp.float64)
         log = jnp.array([r.log for r in self.refs], dtype=bool)
         scale = jnp.array([r.scale for r in self.refs])
         safe = jnp.where(log, values / self.reference, 1.0)
         return jnp.where(log, jnp.log(safe), (values - self.reference) / scale)
 
-    def model(self, theta) -> tuple[Params, Start]:
-        return with_values(self.params, self.start, self.refs, self.values(theta))
+    def model(self, phi) -> tuple[Params, Start]:
+        return with_values(self.params, self.start, self.refs, self.values(phi))
 
     def with_data(self, data: Measurements) -> Problem:
         return eqx.tree_at(lambda p: p.data, self, data)
@@ -210,21 +235,30 @@ class Problem(eqx.Module):
     def fix(self, name: str, value: float) -> Problem:
         """The problem with parameter `name` held at `value` [SI] (for profiles)."""
         j = self.names.index(name)
-        keep = [i for i in range(len(self.refs)) if i != j]
+        keep = jnp.array([i for i in range(len(self.refs)) if i != j], dtype=int)
         params, start = with_values(self.params, self.start, [self.refs[j]], [value])
         return dataclasses.replace(
             self,
             params=params,
             start=start,
-            reference=self.reference[jnp.array(keep, dtype=int)],
-            prior_mean=self.prior_mean[jnp.array(keep, dtype=int)],
-            prior_weight=self.prior_weight[jnp.array(keep, dtype=int)],
-            refs=tuple(self.refs[i] for i in keep),
+            reference=self.reference[keep],
+            prior_mean=self.prior_mean[keep],
+            prior_weight=self.prior_weight[keep],
+            lower=self.lower[keep],
+            upper=self.upper[keep],
+            refs=tuple(self.refs[i] for i in range(len(self.refs)) if i != j),
         )
 
+    def log_prior(self, phi) -> Array:
+        """log density of the priors in phi, up to a constant: the Gaussian
+        terms, -inf outside a uniform prior's range (the flat ones add 0)."""
+        gauss = -0.5 * jnp.sum(((phi - self.prior_mean) * self.prior_weight) ** 2)
+        inside = jnp.all((phi >= self.lower) & (phi <= self.upper))
+        return jnp.where(inside, gauss, -jnp.inf)
 
-def _predict(problem: Problem, theta, adjoint) -> Prediction:
-    params, start = problem.model(theta)
+
+def _predict(problem: Problem, phi, adjoint) -> Prediction:
+    params, start = problem.model(phi)
     return predict(
         params,
         start,
@@ -238,25 +272,27 @@ def _predict(problem: Problem, theta, adjoint) -> Prediction:
     )
 
 
-def residuals(theta, problem: Problem, adjoint=diffrax.ForwardMode()) -> Array:
-    """Whitened residuals: current (n), arrivals (m), then priors (p).
+def residuals(phi, problem: Problem, adjoint=diffrax.ForwardMode()) -> Array:
+    """Whitened residuals: current (n), arrivals (m), wear (w), then priors (p).
 
     A current sample later than the model's muzzle exit (no prediction there)
     counts 0; `fit` chooses the samples so that this does not happen near the
-    optimum.
+    optimum. The uniform priors' ranges are not residuals (see `log_prior`).
     """
     d = problem.data
-    pred = _predict(problem, theta, adjoint)
+    pred = _predict(problem, phi, adjoint)
     finite = jnp.isfinite(pred.current)
     r_i = (jnp.where(finite, pred.current, d.current) - d.current) / d.sigma_current
     r_t = (pred.arrivals - d.arrivals) / d.sigma_arrival
-    r_p = (theta - problem.prior_mean) * problem.prior_weight
-    return jnp.concatenate([r_i, r_t, r_p])
+    r_w = (pred.wear[jnp.array(d.wear_index, dtype=int)] - d.wear) / d.sigma_wear
+    r_p = (phi - problem.prior_mean) * problem.prior_weight
+    return jnp.concatenate([r_i, r_t, r_w, r_p])
 
 
-def loss(theta, problem: Problem, adjoint=diffrax.RecursiveCheckpointAdjoint()) -> Array:
-    """Half the sum of squared whitened residuals (see the module docstring)."""
-    r = residuals(theta, problem, adjoint)
+def loss(phi, problem: Problem, adjoint=diffrax.RecursiveCheckpointAdjoint()) -> Array:
+    """Half the sum of squared whitened residuals (see the module docstring):
+    the negative log posterior inside the uniform priors' ranges, up to a constant."""
+    r = residuals(phi, problem, adjoint)
     return 0.5 * jnp.sum(r**2)
 
 
@@ -269,7 +305,7 @@ value_and_grad = eqx.filter_jit(jax.value_and_grad(loss))  # reverse mode: Recur
 jacobian = eqx.filter_jit(jax.jacfwd(residuals))  # forward mode: ForwardMode
 
 
-predict_jit = eqx.filter_jit(lambda problem, theta: _predict(problem, theta, diffrax.RecursiveCheckpointAdjoint()))
+predict_jit = eqx.filter_jit(lambda problem, phi: _predict(problem, phi, diffrax.RecursiveCheckpointAdjoint()))
 
 
 def make_problem(
@@ -279,8 +315,9 @@ def make_problem(
     *,
     starts: str = "prior",
     start_sigma: tuple[float, float] = DEFAULT_START_SIGMA,
-    k_r: str = "prior",
-    k_r_prior: tuple[float, float] = DEFAULT_KR_PRIOR,
+    k_r: str = "known",
+    k_r_prior: tuple[float | None, float] = (None, DEFAULT_KR_SIGMA),
+    priors: dict | None = None,
     current_window: float = CURRENT_WINDOW,
     rtol: float = FIT_RTOL,
     atol: float = FIT_ATOL,
@@ -292,12 +329,15 @@ def make_problem(
     starts: "prior" (default) adds the lateral start x0, theta0 as nuisance
     parameters with a Gaussian prior centred on the scenario's start, sigma
     `start_sigma` = (x0 [m], theta0 [rad]); "known" holds them at the
-    scenario's values. k_r: "prior" (default) adds the rear contact stiffness
-    contact.k_r (M4) as a nuisance parameter with a log-normal prior,
-    `k_r_prior` = (median [N/m], sigma of ln k_r), the fit starting at the
-    median (the scenario's k_r is not used); "known" holds it at the
-    scenario's value. A nuisance parameter also named in `params` is fitted
-    once, with its prior; with "known" a named one is fitted without a prior.
+    scenario's values. k_r: "known" (default) holds the rear contact stiffness
+    contact.k_r (M4) at the scenario's value (docs/model.md M9: 2e6 N/m);
+    "prior" adds it as a nuisance parameter with a log-normal prior,
+    `k_r_prior` = (median [N/m] or None for the scenario's k_r, sigma of
+    ln k_r). A nuisance parameter also named in `params` is fitted once, with
+    its prior; with "known" a named one is fitted without a prior.
+    priors: {name: (low, high)} [SI] of log-uniform priors (uniform for a
+    parameter of any sign), over DEFAULT_PRIORS (K_w, lambda); a parameter in
+    neither and without a Gaussian prior gets a flat, improper one.
     current_window: only current samples with 0 <= t <= current_window *
     (last measured arrival) enter the loss.
     """
@@ -305,7 +345,8 @@ def make_problem(
         raise FitError(f"starts must be 'prior' or 'known', got {starts!r}")
     if k_r not in ("prior", "known"):
         raise FitError(f"k_r must be 'prior' or 'known', got {k_r!r}")
-    kr_median, kr_sigma = (float(v) for v in k_r_prior)
+    kr_median = float(scenario.params.contact.k_r) if k_r_prior[0] is None else float(k_r_prior[0])
+    kr_sigma = float(k_r_prior[1])
     if not (kr_median > 0 and kr_sigma > 0 and math.isfinite(kr_median) and math.isfinite(kr_sigma)):
         raise FitError(f"the k_r prior needs a positive median and sigma, got {k_r_prior!r}")
     names = [n for n in params if n.strip()]
@@ -328,6 +369,8 @@ def make_problem(
     pos = np.asarray(data.positions)
     if np.any(pos > L_b * (1 + 1e-9)):
         raise FitError(f"a probe at {pos.max():g} m lies beyond the muzzle (launcher.L_b = {L_b:g} m)")
+    if data.wear_index and not bool(scenario.config["wear"]["enabled"]):
+        raise FitError("wear data given, but the scenario has wear.enabled = false (no wear to compare with)")
     t_last = float(np.max(np.asarray(data.arrivals)))
     t = np.asarray(data.t_current)
     keep = (t >= 0.0) & (t <= current_window * t_last)
@@ -335,18 +378,30 @@ def make_problem(
         raise FitError(
             f"only {int(keep.sum())} current samples lie in the launch (0 <= t <= {current_window} x last arrival)"
         )
-    sub = Measurements(
-        t_current=jnp.asarray(t[keep]),
-        current=jnp.asarray(np.asarray(data.current)[keep]),
-        positions=jnp.asarray(pos),
-        arrivals=jnp.asarray(data.arrivals),
-        sigma_current=jnp.asarray(data.sigma_current, dtype=jnp.float64),
-        sigma_arrival=jnp.asarray(data.sigma_arrival, dtype=jnp.float64),
-    )
-    # the start's prior: weight 1 in theta units (scale = its sigma); k_r's:
-    # theta = ln(k_r / median), weight 1 / sigma_log
+    sub = dataclasses.replace(data, t_current=jnp.asarray(t[keep]), current=jnp.asarray(np.asarray(data.current)[keep]))
+    # the start's prior: weight 1 in phi units (scale = its sigma); k_r's:
+    # phi = ln(k_r / median), weight 1 / sigma_log
     weight = [1.0 if a else 1.0 / kr_sigma if b else 0.0 for a, b in zip(is_start, is_kr)]
     reference = np.where(is_kr, kr_median, current_values(p, s, refs))
+    bounds = {**DEFAULT_PRIORS, **(priors or {})}
+    known = {r.name for r in refs} | {r.qualified for r in refs}
+    for name in bounds:
+        if name not in known and name not in DEFAULT_PRIORS:
+            raise FitError(f"a prior is given for {name!r}, which is not fitted")
+    lower, upper = np.full(len(refs), -np.inf), np.full(len(refs), np.inf)
+    for j, r in enumerate(refs):
+        b = bounds.get(r.qualified, bounds.get(r.name))
+        if b is None or weight[j] > 0:
+            continue
+        lo, hi = (float(v) for v in b)
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi and (lo > 0 or not r.log)):
+            raise FitError(f"the prior range of {r.name} must be finite with low < high (and low > 0), got {b!r}")
+        ref = float(reference[j])
+        lower[j], upper[j] = (
+            (math.log(lo / ref), math.log(hi / ref)) if r.log else ((lo - ref) / r.scale, (hi - ref) / r.scale)
+        )
+        if not lower[j] <= 0.0 <= upper[j]:
+            raise FitError(f"the scenario's {r.name} = {ref:g} lies outside its prior range [{lo:g}, {hi:g}]")
     solver = scenario.config["solver"]
     return Problem(
         params=p,
@@ -355,6 +410,8 @@ def make_problem(
         reference=jnp.asarray(reference),
         prior_mean=jnp.zeros(len(refs)),
         prior_weight=jnp.asarray(weight),
+        lower=jnp.asarray(lower),
+        upper=jnp.asarray(upper),
         refs=tuple(refs),
         rtol=rtol,
         atol=atol,
@@ -363,4 +420,4 @@ def make_problem(
     )
 
 
-residuals_jit = eqx.filter_jit(lambda theta, problem: residuals(theta, problem, diffrax.RecursiveCheckpointAdjoint()))
+residuals_jit = eqx.filter_jit(lambda phi, problem: residuals(phi, problem, diffrax.RecursiveCheckpointAdjoint()))

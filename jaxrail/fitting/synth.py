@@ -5,7 +5,12 @@ Processed form (what `jaxrail fit` reads):
   muzzle exit, plus white Gaussian noise of `current_noise` [A];
 - arrivals: the time the mass centre reaches each probe position (M1, y = p),
   plus white Gaussian noise of `arrival_noise` [s]. Default probes: `n_probes`
-  at L_b (k - 1/2) / n_probes, k = 1..n_probes.
+  at L_b (k - 1/2) / n_probes, k = 1..n_probes (or any `positions` in
+  (0, L_b]; one at L_b is the muzzle event's time);
+- wear: the front wear of both corners at the muzzle, W_1 (front right) and
+  W_2 (front left) of the final state (M7), plus white Gaussian noise of
+  `wear_sigma` [m], clipped at 0 (a measured depth is never negative); only
+  for a scenario with wear on.
 
 Raw form (`raw=True`), the traces those come from:
 - Rogowski: dI/dt [A/s] from a pre-trigger baseline (t < 0) to the muzzle,
@@ -34,7 +39,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrail.fitting.diagnostics import ArrivalData, BdotTraces, CurrentData, RogowskiTrace
-from jaxrail.fitting.measurement import arrival_times
+from jaxrail.fitting.measurement import WEAR_CORNERS, arrival_times
+from jaxrail.fitting.wear_file import WearData
 from jaxrail.io.files import write_text
 from jaxrail.physics.dynamics import forces
 from jaxrail.physics.params import Params, Start
@@ -59,6 +65,7 @@ class Synthetic:
     bdot: BdotTraces | None = None
     clean_current: np.ndarray | None = None  # noise-free current at current.t [A]
     clean_arrivals: np.ndarray | None = None  # noise-free arrival times [s]
+    wear: WearData | None = None  # measured front wear (scenarios with wear on)
 
 
 @eqx.filter_jit
@@ -73,8 +80,9 @@ def _dense_solution(params: Params, start: Start, positions, rtol: float, atol: 
         max_steps=max_steps,
     )
     k = params.circuit.n_modules
-    t1 = sol.ts[-1]
-    return sol, t1, arrival_times(sol, positions, k, t1), result_code(sol.result, sol.ys[-1])
+    t1, z1 = sol.ts[-1], sol.ys[-1]
+    wear = jnp.stack([z1[index(k, "W_1")], z1[index(k, "W_2")]])
+    return sol, t1, arrival_times(sol, positions, k, t1), result_code(sol.result, z1), wear, z1[index(k, "v_y")]
 
 
 @eqx.filter_jit
@@ -116,6 +124,7 @@ def synthesize(
     bdot_noise: float = 1e-3,
     params: Params | None = None,
     start: Start | None = None,
+    wear_sigma: float = 10e-6,
 ) -> Synthetic:
     """Synthetic diagnostics of `scenario` (or of explicit `params`, `start`).
 
@@ -123,15 +132,20 @@ def synthesize(
     n_probes or positions [m]: the probes; dt [s]: current sampling;
     raw: also the raw traces (raw_dt [s] B-dot sampling, pre_trigger [s] of
     baseline before t = 0, rogowski_offset and bdot_noise as fractions of the
-    peak signal). Raises ValueError if the launch does not reach the muzzle.
+    peak signal); wear_sigma [m]: the noise of each corner's measured wear
+    (scenarios with wear on; drawn after all the other noise, so the other
+    files do not depend on it). Raises ValueError if the launch does not
+    reach the muzzle or a probe lies outside (0, L_b].
     """
     params = scenario.params if params is None else params
     start = scenario.start if start is None else start
     solver = scenario.config["solver"]
     L_b = float(params.launcher.L_b)
     pos = default_positions(L_b, n_probes) if positions is None else np.sort(np.asarray(positions, dtype=float))
+    if pos.size and (pos[0] <= 0 or pos[-1] > L_b * (1 + 1e-12)):
+        raise ValueError(f"probe positions must lie in (0, L_b = {L_b:g} m], got {pos[0]:g} .. {pos[-1]:g}")
     rng = np.random.default_rng(seed)
-    sol, t1, arr, code = _dense_solution(
+    sol, t1, arr, code, wear_true, v_exit = _dense_solution(
         params, start, jnp.asarray(pos), SYNTH_RTOL, SYNTH_ATOL, float(solver["t_max"]), int(solver["max_steps"]) * 4
     )
     if int(code) != ResultCode.MUZZLE:
@@ -155,8 +169,11 @@ def synthesize(
         "lambda": float(params.friction.lam),
         "x0": float(start.x0),
         "theta0": float(start.theta0),
+        "k_r": float(params.contact.k_r),
+        "muzzle_velocity_m_s": float(v_exit),
     }
     out = Synthetic(current, arrivals, truth, clean_current=i_clean, clean_arrivals=arr)
+    wear_on = bool(params.wear.enabled)
     if raw:
         noise = (current_noise, arrival_noise, rogowski_offset, bdot_noise)
         out.rogowski, out.bdot = _raw_traces(sol, params, t1, pos, rng, dt, raw_dt, pre_trigger, *noise)
@@ -168,6 +185,12 @@ def synthesize(
             "bdot_standoff_m": BDOT_STANDOFF,
             "bdot_gain_V_s_per_A": BDOT_GAIN,
         }
+    if wear_on:
+        w = np.asarray(wear_true)
+        measured = np.maximum(w + wear_sigma * rng.standard_normal(2), 0.0)
+        out.wear = WearData(WEAR_CORNERS, measured, np.full(2, float(wear_sigma)), source="synthetic")
+        truth["wear"] = {c: float(v) for c, v in zip(WEAR_CORNERS, w)}
+        truth["noise"]["wear_m"] = float(wear_sigma)
     return out
 
 
@@ -200,7 +223,7 @@ def _raw_traces(sol, params, t1, pos, rng, dt, raw_dt, pre, current_noise, arriv
 
 def write(synthetic: Synthetic, out_dir: str | Path) -> dict:
     """Write current.csv and bdot.csv (and with raw traces rogowski_raw.csv,
-    bdot_raw.csv), plus truth.json, atomically; returns {kind: path}."""
+    bdot_raw.csv; with wear wear.csv), plus truth.json, atomically; returns {kind: path}."""
     from jaxrail.fitting.diagnostics import write_arrivals, write_bdot_traces, write_current, write_rogowski
 
     out = Path(out_dir)
@@ -213,6 +236,10 @@ def write(synthetic: Synthetic, out_dir: str | Path) -> dict:
         paths["rogowski_raw"] = write_rogowski(synthetic.rogowski, out / "rogowski_raw.csv")
     if synthetic.bdot is not None:
         paths["bdot_raw"] = write_bdot_traces(synthetic.bdot, out / "bdot_raw.csv")
+    if synthetic.wear is not None:
+        from jaxrail.fitting.wear_file import write_wear
+
+        paths["wear"] = write_wear(synthetic.wear, out / "wear.csv")
     truth_path = out / "truth.json"
     write_text(truth_path, json.dumps(synthetic.truth, indent=2) + "\n")
     paths["truth"] = truth_path

@@ -1,0 +1,292 @@
+"""Calibration of `jaxrail fit`'s intervals on data of an independent implementation
+(docs/fitting.md, "Calibration").
+
+    python experiments/fit_calibration.py data  [--config hidden|short] [--n 60] [--out DIR]
+    python experiments/fit_calibration.py fit   [--config ..] [--n ..] [--wear yes,no] [--out DIR]
+    python experiments/fit_calibration.py table [--config ..] [--out DIR]
+
+Data sets come from benchmarks/baselines/model_numpy.py (NumPy/SciPy, written
+apart from jaxrail) at docs/model.md M9 values (k_r 2e6 N/m) and No.04's
+set-up (wear on, M10), with the truths and starts drawn from the
+distributions the issue names: K_w log-uniform in [0.01, 0.1], lambda uniform
+in [0.006, 0.02] s/m, x0 ~ N(0, 0.1 mm), theta0 ~ N(0, 0.1 deg). Noise: 2 kA
+on the current (sampled every 1 us from t = 0 to the muzzle), 0.5 us on the
+arrival times, 10 um on each front corner's wear (W_1, W_2 at the muzzle,
+M7). Configurations:
+
+- hidden: the full 3 m barrel, 12 probes every 0.25 m (the last at the
+  muzzle): the configuration of the issue's acceptance data;
+- short: a 1 m barrel, 4 probes every 0.25 m (the last at the muzzle): the
+  same physics at a third of the cost, for the 50+ data sets.
+
+Each data set is fitted as the issue's hidden check does:
+`jaxrail fit --example 04 --set start.x0=0 --set start.theta0=0 --current ..
+--bdot .. [--wear ..] --json` (plus `--set launcher.L_b=1` for short), in
+process through jaxrail.cli.main. Results go to DIR/<config>/results.json,
+rewritten atomically after every fit (resumable: done fits are skipped).
+`table` prints coverage of the 68% and 95% intervals per parameter with a
+95% Clopper-Pearson interval of each coverage (scipy.stats.binomtest), the
+median interval width (as a factor hi/lo), the unidentified fraction and
+the errors, with and without the wear file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib.util
+import io
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+_spec = importlib.util.spec_from_file_location("model_numpy", ROOT / "benchmarks" / "baselines" / "model_numpy.py")
+model_numpy = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(model_numpy)
+
+CURRENT_NOISE, ARRIVAL_NOISE, WEAR_SIGMA, DT = 2e3, 0.5e-6, 10e-6, 1e-6
+DEG, MM = math.pi / 180.0, 1e-3
+CONFIGS = {
+    "hidden": {"L_b": 3.0, "positions": np.arange(1, 13) * 0.25, "extra": []},
+    "short": {"L_b": 1.0, "positions": np.arange(1, 5) * 0.25, "extra": ["--set", "launcher.L_b=1"]},
+}
+SEED0 = 1700  # data set k uses numpy seed SEED0 + k (truth, start and noise)
+
+
+def log(msg):
+    print(msg, file=sys.stderr, flush=True)
+
+
+def independent_launch(p: dict, positions, rtol=1e-9, atol=1e-11):
+    """model_numpy's right-hand side integrated by SciPy's DOP853 piecewise
+    between trigger times (the fired modules fixed per piece, as its
+    solve_scipy), to the muzzle event. Returns the current every DT from 0 to
+    the exit, the arrival times at `positions` (events y = p; a probe at the
+    muzzle is the muzzle event's time), the exit time, W_1, W_2 and v_y there."""
+    K = len(p["t_trigger"])
+    o = 2 * K
+    iy = o + model_numpy.IY
+    L_b, t_max = p["L_b"], p["t_max"]
+    positions = np.asarray(positions, dtype=float)
+    at_muzzle = np.abs(positions - L_b) <= 1e-12 * L_b
+
+    def muzzle(t, y, *args):
+        return y[iy] - L_b
+
+    muzzle.terminal, muzzle.direction = True, 1.0
+
+    def probe(q):
+        def ev(t, y, *args):
+            return y[iy] - q
+
+        ev.terminal, ev.direction = False, 1.0
+        return ev
+
+    events = [muzzle] + [probe(q) for q in positions[~at_muzzle]]
+    breaks = np.unique(np.concatenate([[0.0], p["t_trigger"][p["t_trigger"] < t_max], [t_max]]))
+    y0 = model_numpy.initial_state(p)
+    pieces, inner, t_exit, z_exit = [], np.full(int((~at_muzzle).sum()), np.nan), None, None
+    for t_a, t_b in zip(breaks[:-1], breaks[1:]):
+        closed = p["t_trigger"] <= t_a
+        sol = solve_ivp(
+            model_numpy.rhs,
+            (t_a, t_b),
+            y0,
+            method="DOP853",
+            rtol=rtol,
+            atol=atol,
+            events=events,
+            args=(p, closed),
+            dense_output=True,
+        )
+        if sol.status < 0:
+            raise RuntimeError(sol.message)
+        pieces.append((t_a, sol.t[-1], sol.sol))
+        for k, te in enumerate(sol.t_events[1:]):
+            if len(te) and np.isnan(inner[k]):
+                inner[k] = te[0]
+        y0 = sol.y[:, -1]
+        if sol.status == 1:
+            t_exit, z_exit = float(sol.t_events[0][0]), sol.y_events[0][0]
+            break
+    if t_exit is None or np.any(np.isnan(inner)):
+        raise RuntimeError("the independent launch did not reach the muzzle")
+    arrivals = np.full(len(positions), t_exit)
+    arrivals[~at_muzzle] = inner
+    t = np.arange(0.0, t_exit, DT)
+    current = np.empty_like(t)
+    for t_a, t_e, f in pieces:
+        m = (t >= t_a) & (t <= t_e)
+        if m.any():
+            current[m] = f(t[m])[K:o].sum(axis=0)
+    wear = np.array([z_exit[o + model_numpy.IW1], z_exit[o + model_numpy.IW2]])
+    return t, current, arrivals, t_exit, wear, float(z_exit[o + model_numpy.IVY])
+
+
+def draw(k: int) -> tuple[dict, np.random.Generator]:
+    """Truth and start of data set k from the issue's distributions, and the
+    generator that then draws its noise."""
+    rng = np.random.default_rng(SEED0 + k)
+    truth = {
+        "K_w": float(np.exp(rng.uniform(np.log(0.01), np.log(0.1)))),
+        "lambda": float(rng.uniform(0.006, 0.02)),
+        "x0": float(rng.normal(0.0, 0.1 * MM)),
+        "theta0": float(rng.normal(0.0, 0.1 * DEG)),
+    }
+    return truth, rng
+
+
+def make_data(config: str, k: int, out: Path) -> dict:
+    """Files current.csv, bdot.csv, wear.csv and truth.json of data set k."""
+    from jaxrail.fitting.diagnostics import ArrivalData, CurrentData, write_arrivals, write_current
+    from jaxrail.fitting.wear_file import WearData, write_wear
+    from jaxrail.io.files import write_text
+
+    d = out / config / f"set{k:03d}"
+    if (d / "truth.json").exists():
+        return json.loads((d / "truth.json").read_text())
+    cfg = CONFIGS[config]
+    truth, rng = draw(k)
+    p = model_numpy.example_params(4)  # No.04: wear on (M10); k_r 2e6 (M9)
+    p.update(L_b=cfg["L_b"], **truth)
+    t0 = time.perf_counter()
+    t, i_clean, arr_clean, t_exit, wear, v_exit = independent_launch(p, cfg["positions"])
+    wall = time.perf_counter() - t0
+    d.mkdir(parents=True, exist_ok=True)
+    note = f"model_numpy (independent), No.04 set-up, {config}, data set {k}: {truth}"
+    cur = CurrentData(t=t, current=i_clean + CURRENT_NOISE * rng.standard_normal(t.shape), source="model_numpy")
+    arr = ArrivalData(cfg["positions"], arr_clean + ARRIVAL_NOISE * rng.standard_normal(len(arr_clean)))
+    measured = np.maximum(wear + WEAR_SIGMA * rng.standard_normal(2), 0.0)  # a depth is never negative
+    write_current(cur, d / "current.csv", note)
+    write_arrivals(arr, d / "bdot.csv", note)
+    write_wear(WearData(("front_right", "front_left"), measured, np.full(2, WEAR_SIGMA)), d / "wear.csv", note)
+    info = {
+        "config": config,
+        "set": k,
+        "truth": truth,
+        "wear_true_m": wear.tolist(),
+        "exit_time_s": t_exit,
+        "muzzle_velocity_m_s": v_exit,
+        "arrivals_clean_s": arr_clean.tolist(),
+        "data_wall_s": wall,
+    }
+    write_text(d / "truth.json", json.dumps(info, indent=1) + "\n")
+    log(f"{config} set {k}: {truth}, wear {wear * 1e6} um, exit {t_exit * 1e3:.4f} ms ({wall:.0f} s)")
+    return info
+
+
+def run_fit(config: str, k: int, out: Path, wear: bool, extra=()) -> dict:
+    from jaxrail import cli
+
+    d = out / config / f"set{k:03d}"
+    argv = ["fit", "--example", "04", "--set", "start.x0=0", "--set", "start.theta0=0"]
+    argv += [*CONFIGS[config]["extra"], "--current", str(d / "current.csv"), "--bdot", str(d / "bdot.csv")]
+    argv += (["--wear", str(d / "wear.csv")] if wear else []) + list(extra) + ["--json"]
+    buf = io.StringIO()
+    t0 = time.perf_counter()
+    with contextlib.redirect_stdout(buf):
+        rc = cli.main(argv)
+    r = json.loads(buf.getvalue())
+    r["exit_code"], r["command_wall_s"] = rc, time.perf_counter() - t0
+    return r
+
+
+def _coverage(hits: int, n: int) -> str:
+    from scipy.stats import binomtest
+
+    if n == 0:
+        return "-"
+    ci = binomtest(hits, n).proportion_ci(0.95)
+    return f"{hits}/{n} = {hits / n:.2f} [{ci.low:.2f}, {ci.high:.2f}]"
+
+
+def table(results: list[dict], names=("K_w", "lambda", "x0", "theta0")) -> str:
+    lines = [
+        "| wear | parameter | fits | 68% coverage [95% CI] | 95% coverage [95% CI] | median 95% width | "
+        "unidentified | median abs error (log) | not converged |",
+        "|" + "---|" * 9,
+    ]
+    for wear in (True, False):
+        rows = [r for r in results if r["wear"] == wear]
+        if not rows:
+            continue
+        for n in names:
+            cov68 = cov95 = used = unid = 0
+            widths, errors = [], []
+            for r in rows:
+                iv95, iv68 = r["fit"].get("intervals_95", {}).get(n), r["fit"].get("intervals_68", {}).get(n)
+                if iv95 is None:
+                    continue
+                used += 1
+                t = r["truth"][n]
+                lo, hi = iv95
+                cov95 += (lo is None or lo <= t) and (hi is None or t <= hi)
+                if iv68 is not None:
+                    cov68 += (iv68[0] is None or iv68[0] <= t) and (iv68[1] is None or t <= iv68[1])
+                unid += not r["fit"].get("identified", {}).get(n, True)
+                if n in ("K_w", "lambda"):
+                    widths.append(hi / lo if lo and hi else math.inf)
+                    errors.append(abs(math.log(r["fit"]["estimates"][n] / t)))
+                else:
+                    widths.append((hi - lo) if lo is not None and hi is not None else math.inf)
+                    errors.append(abs(r["fit"]["estimates"][n] - t))
+            conv = sum(1 for r in rows if not r["fit"].get("converged"))
+            unit = "x" if n in ("K_w", "lambda") else ""
+            lines.append(
+                f"| {'yes' if wear else 'no'} | {n} | {used} | {_coverage(cov68, used)} | {_coverage(cov95, used)} "
+                f"| {unit}{np.median(widths) if widths else math.nan:.3g} | {unid}/{used} "
+                f"| {np.median(errors) if errors else math.nan:.3g} | {conv} |"
+            )
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("stage", choices=("data", "fit", "table"))
+    ap.add_argument("--config", choices=tuple(CONFIGS), default="short")
+    ap.add_argument("--n", type=int, default=60, help="data sets 0..n-1")
+    ap.add_argument("--first", type=int, default=0)
+    ap.add_argument("--wear", default="yes,no", help="fit with the wear file (yes), without (no), or both")
+    ap.add_argument("--out", default="out/fit_calibration")
+    args = ap.parse_args(argv)
+    from jaxrail.io.files import write_text
+
+    out = Path(args.out)
+    sets = range(args.first, args.n)
+    path = out / args.config / "results.json"
+    results = json.loads(path.read_text()) if path.exists() else []
+    if args.stage == "data":
+        for k in sets:
+            make_data(args.config, k, out)
+        return
+    if args.stage == "table":
+        print(table(results))
+        return
+    done = {(r["set"], r["wear"]) for r in results}
+    for k in sets:
+        info = make_data(args.config, k, out)
+        for w in args.wear.split(","):
+            wear = w == "yes"
+            if (k, wear) in done:
+                continue
+            r = run_fit(args.config, k, out, wear)
+            results.append({"set": k, "wear": wear, "truth": info["truth"], "fit": r})
+            write_text(path, json.dumps(results, indent=1) + "\n")
+            est, iv = r.get("estimates", {}), r.get("intervals_95", {})
+            log(
+                f"{args.config} set {k} wear {w}: K_w {est.get('K_w', math.nan):.4g} (truth {info['truth']['K_w']:.4g})"
+                f" {iv.get('K_w')}, lambda {est.get('lambda', math.nan):.4g} (truth {info['truth']['lambda']:.4g})"
+                f" {iv.get('lambda')}, rc {r['exit_code']}, {r['command_wall_s']:.0f} s"
+            )
+
+
+if __name__ == "__main__":
+    main()
