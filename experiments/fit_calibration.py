@@ -4,6 +4,7 @@
     python experiments/fit_calibration.py data  [--config hidden|short] [--n 60] [--out DIR]
     python experiments/fit_calibration.py fit   [--config ..] [--n ..] [--wear yes,no] [--out DIR]
     python experiments/fit_calibration.py table [--config ..] [--out DIR]
+    python experiments/fit_calibration.py batch [--n 64] [--wear yes,no] [--out DIR]   # vmapped, config batch
 
 Data sets come from benchmarks/baselines/model_numpy.py (NumPy/SciPy, written
 apart from jaxrail) at docs/model.md M9 values (k_r 2e6 N/m) and No.04's
@@ -16,8 +17,22 @@ M7). Configurations:
 
 - hidden: the full 3 m barrel, 12 probes every 0.25 m (the last at the
   muzzle): the configuration of the issue's acceptance data;
-- short: a 1 m barrel, 4 probes every 0.25 m (the last at the muzzle): the
-  same physics at a third of the cost, for the 50+ data sets.
+- short: a 1 m barrel, 4 probes every 0.25 m (the last at the muzzle);
+- batch: a 0.5 m barrel, 2 probes (0.25 m and the muzzle), for the 50+ data
+  sets that 2 shared cores allow, fitted in vmapped batches (`batch`).
+
+`batch` measures coverage without the CLI's root finding: the level-L
+profile interval of parameter j holds the truth exactly when the
+likelihood-ratio statistic at the truth, W_j = 2 (profile(truth_j) -
+optimum), is at most chi^2_1(L) (jaxrail.fitting.intervals). Per data set:
+the optimum from the four start quadrants (as `fit`), the profile at the
+truth of K_w and of lambda; all as vmapped
+Levenberg-Marquardt solves of the fit's own compiled function, the current
+cut to the samples every set has (t <= 0.98 x the shortest last arrival).
+Widths and "identified" (the 95% interval inside K_w's prior range) there
+are Laplace ones (SVD of the local Jacobian at the optimum), to save the
+profile fits at the bounds that 2 shared cores could not afford; the CLI's
+profile widths are those of the `fit` stage.
 
 Each data set is fitted as the issue's hidden check does:
 `jaxrail fit --example 04 --set start.x0=0 --set start.theta0=0 --current ..
@@ -57,6 +72,7 @@ DEG, MM = math.pi / 180.0, 1e-3
 CONFIGS = {
     "hidden": {"L_b": 3.0, "positions": np.arange(1, 13) * 0.25, "extra": []},
     "short": {"L_b": 1.0, "positions": np.arange(1, 5) * 0.25, "extra": ["--set", "launcher.L_b=1"]},
+    "batch": {"L_b": 0.5, "positions": np.array([0.25, 0.5]), "extra": ["--set", "launcher.L_b=0.5"]},
 }
 SEED0 = 1700  # data set k uses numpy seed SEED0 + k (truth, start and noise)
 
@@ -248,9 +264,141 @@ def table(results: list[dict], names=("K_w", "lambda", "x0", "theta0")) -> str:
     return "\n".join(lines)
 
 
+def batch(sets, wear: bool, out: Path) -> list[dict]:
+    """Vmapped fits of data sets `sets` of config batch (see the module
+    docstring): per set the truth, the optimum, W at the truth, and the
+    Laplace sd of each parameter."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from jaxrail import fitting as fit
+    from jaxrail.fitting.diagnostics import load_arrivals, load_current
+    from jaxrail.fitting.least_squares import LM_TOL, _least_squares, _solver
+    from jaxrail.fitting.wear_file import load_wear
+    from jaxrail.scenario.config import load_scenario
+
+    config = "batch"
+    infos = [make_data(config, k, out) for k in sets]
+    dirs = [out / config / f"set{k:03d}" for k in sets]
+    cur = [load_current(d / "current.csv") for d in dirs]
+    arr = [load_arrivals(d / "bdot.csv") for d in dirs]
+    wr = [load_wear(d / "wear.csv") for d in dirs]
+    t_cut = 0.98 * min(a.times[-1] for a in arr)
+    n = int(np.sum(cur[0].t <= t_cut))
+    sc = load_scenario(example=4, overrides=["start.x0=0", "start.theta0=0", "launcher.L_b=0.5"])
+    first = dataclasses.replace(cur[0], t=cur[0].t[:n], current=cur[0].current[:n])
+    data = fit.Measurements.from_records(first, arr[0], CURRENT_NOISE, ARRIVAL_NOISE, wr[0] if wear else None)
+    problem = fit.make_problem(sc, data, current_window=10.0)
+    N, p = len(sets), len(problem.names)
+    currents = jnp.asarray(np.stack([c.current[:n] for c in cur]))
+    arrivals = jnp.asarray(np.stack([a.times for a in arr]))
+    wears = jnp.asarray(np.stack([w.depth for w in wr])) if wear else jnp.zeros((N, 0))
+    truth = np.array([[info["truth"][nm] for nm in problem.names] for info in infos])
+    phi_true = np.asarray(problem.phi(jnp.asarray(truth)))
+    solver = _solver(LM_TOL, LM_TOL)
+
+    @jax.jit
+    @jax.vmap
+    def fitted(c, a, w, held, value, phi0):
+        pr = problem.with_data(dataclasses.replace(problem.data, current=c, arrivals=a, wear=w))
+        phi, result, steps, loss = _least_squares(pr, phi0, held, value, solver, 60)
+        return phi, loss, result._value, steps
+
+    @jax.jit
+    @jax.vmap
+    def jac(c, a, w, phi):
+        pr = problem.with_data(dataclasses.replace(problem.data, current=c, arrivals=a, wear=w))
+        return fit.jacobian(phi, pr)
+
+    def run(held, value, phi0):
+        held = jnp.broadcast_to(jnp.asarray(held), (N, p))
+        t0 = time.perf_counter()
+        out_ = [np.asarray(v) for v in fitted(currents, arrivals, wears, held, jnp.asarray(value), jnp.asarray(phi0))]
+        log(f"  batch of {N}: {time.perf_counter() - t0:.0f} s, steps max {out_[3].max()}")
+        return out_
+
+    nuis = [problem.names.index(nm) for nm in ("x0", "theta0")]
+    best = None
+    for q in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+        phi0 = np.zeros((N, p))
+        phi0[:, nuis] = q
+        ph, ls, res, _ = run([False] * p, np.zeros((N, p)), phi0)
+        if best is None:
+            best = [ph, ls, res]
+        else:
+            better = ls < best[1]
+            best = [
+                np.where(better[:, None], ph, best[0]),
+                np.where(better, ls, best[1]),
+                np.where(better, res, best[2]),
+            ]
+    phi_hat, loss_hat, res_hat = best
+    W = {}
+    for nm in ("K_w", "lambda"):
+        j = problem.names.index(nm)
+        held = [k == j for k in range(p)]
+        value = phi_true * np.asarray(held)
+        _, ls, res, _ = run(held, value, np.where(np.asarray(held), phi_true, phi_hat))
+        W[nm] = (2 * (ls - loss_hat), res)
+    J = np.asarray(jac(currents, arrivals, wears, jnp.asarray(phi_hat)))
+    jk = problem.names.index("K_w")
+    rows = []
+    for k in range(N):
+        cov = fit.svd_covariance(J[k])
+        sd = np.sqrt(np.diag(cov))
+        rows.append(
+            {
+                "set": int(sets[k]),
+                "wear": wear,
+                "truth": infos[k]["truth"],
+                "estimates": dict(zip(problem.names, np.asarray(problem.values(jnp.asarray(phi_hat[k]))).tolist())),
+                "optimum_ok": bool(res_hat[k] == 0),
+                "W": {nm: float(W[nm][0][k]) for nm in W},
+                "W_ok": {nm: bool(W[nm][1][k] == 0) for nm in W},
+                # Laplace: the 95% interval exp(+-1.96 sd) around the estimate inside K_w's prior range
+                "identified_K_w": bool(
+                    float(problem.lower[jk]) < phi_hat[k, jk] - 1.96 * sd[jk]
+                    and phi_hat[k, jk] + 1.96 * sd[jk] < float(problem.upper[jk])
+                ),
+                "laplace_sd": dict(zip(problem.names, sd.tolist())),
+                "n_current": n,
+            }
+        )
+    return rows
+
+
+def batch_table(rows: list[dict]) -> str:
+    from scipy.stats import chi2
+
+    lines = [
+        "| wear | parameter | sets | 68% coverage [95% CI] | 95% coverage [95% CI] | median Laplace 95% width "
+        "| K_w unidentified (Laplace) | median abs error of ln |",
+        "|" + "---|" * 8,
+    ]
+    for wear in (True, False):
+        rs = [r for r in rows if r["wear"] == wear and r["optimum_ok"]]
+        if not rs:
+            continue
+        for nm in ("K_w", "lambda"):
+            ok = [r for r in rs if r["W_ok"][nm]]
+            c68 = sum(r["W"][nm] <= chi2.ppf(0.68, 1) for r in ok)
+            c95 = sum(r["W"][nm] <= chi2.ppf(0.95, 1) for r in ok)
+            width = np.median([math.exp(3.92 * r["laplace_sd"][nm]) for r in ok]) if ok else math.nan
+            unid = sum(not r["identified_K_w"] for r in ok)
+            err = np.median([abs(math.log(r["estimates"][nm] / r["truth"][nm])) for r in ok]) if ok else math.nan
+            lines.append(
+                f"| {'yes' if wear else 'no'} | {nm} | {len(ok)} | {_coverage(c68, len(ok))} "
+                f"| {_coverage(c95, len(ok))} "
+                f"| x{width:.3g} | {unid}/{len(ok) if nm == 'K_w' else '-'} | {err:.3g} |"
+            )
+    return "\n".join(lines)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("stage", choices=("data", "fit", "table"))
+    ap.add_argument("stage", choices=("data", "fit", "table", "batch"))
     ap.add_argument("--config", choices=tuple(CONFIGS), default="short")
     ap.add_argument("--n", type=int, default=60, help="data sets 0..n-1")
     ap.add_argument("--first", type=int, default=0)
@@ -268,7 +416,22 @@ def main(argv=None):
             make_data(args.config, k, out)
         return
     if args.stage == "table":
-        print(table(results))
+        print(table(results) if args.config != "batch" else batch_table(results))
+        return
+    if args.stage == "batch":
+        path = out / "batch" / "results.json"
+        results = json.loads(path.read_text()) if path.exists() else []
+        for w in args.wear.split(","):
+            wear = w == "yes"
+            todo = [k for k in sets if (k, wear) not in {(r["set"], r["wear"]) for r in results}]
+            if not todo:
+                continue
+            t0 = time.perf_counter()
+            rows = batch(todo, wear, out)
+            log(f"batch wear {w}: {len(todo)} sets in {time.perf_counter() - t0:.0f} s")
+            results += rows
+            write_text(path, json.dumps(results, indent=1) + "\n")
+        print(batch_table(results))
         return
     done = {(r["set"], r["wear"]) for r in results}
     for k in sets:

@@ -18,9 +18,10 @@ Files are written in jaxrail's formats (current.csv, bdot.csv) under
 DIR/<truth>/seed<k>/, and each is fitted by `jaxrail fit --example 4 --json`
 (run in-process through jaxrail.cli.main, so the compiled code is reused):
 
-- default: `jaxrail fit --example 4 --current .. --bdot ..` (start and k_r as
-  nuisance parameters with priors, k_r's log-normal with median M9's 1e6 N/m);
-- kr_mid:  `--kr-prior 1.414e6,0.347` (k_r's prior with median 1.41e6 N/m, the
+- default: the default fit of the session that made these rows (start and
+  k_r as nuisance parameters with priors, k_r's log-normal with median
+  1e6 N/m, M9's first value): `--kr prior --kr-prior 1e6,0.347` today;
+- kr_mid:  `--kr prior --kr-prior 1.414e6,0.347` (k_r's prior with median 1.41e6 N/m, the
   geometric mean of 1e6 and 2e6: the default before; its rows were written
   as "default" and are relabelled "kr_mid" on loading);
 - kr2e6:   `--kr known` (k_r held at jaxrail's 2e6, start as nuisance: the
@@ -66,12 +67,14 @@ TRUTHS = {
     "Kw0.075_lam0.008": {"K_w": 0.075, "lambda": 0.008},
     "Kw0.03_lam0.012": {"K_w": 0.03, "lambda": 0.012},
 }
+# the flags that give each way's fit with today's `jaxrail fit` (whose default holds k_r at the
+# scenario's 2e6 and has no K_w scan with a wear file; these data have no wear file, so the scan runs)
 WAYS = {
-    "default": [],
+    "default": ["--kr", "prior", "--kr-prior", "1e6,0.347"],
     "kr2e6": ["--kr", "known"],
     "kr1e6": ["--set", "contact.k_r=1e6"],
     "known": ["--set", "contact.k_r=1e6", "--starts", "known"],
-    "kr_mid": ["--kr-prior", "1.414e6,0.347"],
+    "kr_mid": ["--kr", "prior", "--kr-prior", "1.414e6,0.347"],
 }
 
 
@@ -207,9 +210,9 @@ def truth_local(current: str, bdot: str, truth: dict) -> dict:
     sc = load_scenario(example=4, overrides=[{"contact": {"k_r": 1e6}}])
     data = fit.Measurements.from_records(load_current(current), load_arrivals(bdot), CURRENT_NOISE, ARRIVAL_NOISE)
     problem = fit.make_problem(sc, data, k_r="known")
-    theta = problem.theta(jnp.array([truth["K_w"], truth["lambda"], float(sc.start.x0), float(sc.start.theta0)]))
-    r = fit.fit(problem, theta, progress=False, uncertainty="none", scan=None)
-    return {"loss_at_truth": float(fit.loss_jit(theta, problem)), "loss": r.loss, "estimates": r.estimates}
+    phi = problem.phi(jnp.array([truth["K_w"], truth["lambda"], float(sc.start.x0), float(sc.start.theta0)]))
+    r = fit.fit(problem, phi, progress=False, uncertainty="none", start_quadrants=False)
+    return {"loss_at_truth": float(fit.loss_jit(phi, problem)), "loss": r.loss, "estimates": r.estimates}
 
 
 def _g(x, digits=4):

@@ -55,6 +55,30 @@ CURRENT_NOISE, ARRIVAL_NOISE, N_PROBES = 2e3, 0.5e-6, 12
 TRUTHS = {"M9": {}, "perturbed": {"wear": {"K_w": 0.075}, "friction": {"lambda": 0.008}}}
 
 
+PROFILE_LEVELS = {"68": 0.5, "95": 1.92}  # loss rise of a 1-parameter likelihood interval
+
+
+def profile_interval(values, delta, level: float):
+    """Where a profile on a grid (values sorted, delta = loss - minimum) first
+    rises by `level` on each side of its minimum, by linear interpolation;
+    None where it does not (this study's grid summary; `jaxrail fit` itself
+    root-finds the crossings, jaxrail.fitting.intervals)."""
+    values, delta = np.asarray(values, float), np.asarray(delta, float)
+    k = int(np.nanargmin(delta))
+    lo = hi = None
+    for i in range(k, 0, -1):
+        if delta[i - 1] >= level:
+            f = (level - delta[i]) / (delta[i - 1] - delta[i])
+            lo = float(values[i] + f * (values[i - 1] - values[i]))
+            break
+    for i in range(k, len(values) - 1):
+        if delta[i + 1] >= level:
+            f = (level - delta[i]) / (delta[i + 1] - delta[i])
+            hi = float(values[i] + f * (values[i + 1] - values[i]))
+            break
+    return lo, hi
+
+
 def measurements(s, sigma_i=CURRENT_NOISE, sigma_t=ARRIVAL_NOISE, current=None, arrivals=None):
     current = s.current if current is None else current
     arrivals = s.arrivals if arrivals is None else arrivals
@@ -191,7 +215,7 @@ def section_valley(base) -> dict:
         s = synth.synthesize(truth, current_noise=0.0, arrival_noise=0.0, n_probes=N_PROBES, positions=positions)
         problem = fit.make_problem(base, measurements(s), ("K_w", "lambda"), starts="known", k_r="known")
         n_i = int(problem.data.current.shape[0])
-        t_true = np.asarray(problem.theta(jnp.array([s.truth["K_w"], s.truth["lambda"]])))
+        t_true = np.asarray(problem.phi(jnp.array([s.truth["K_w"], s.truth["lambda"]])))
         rows = []
         for factor in (0.3, 0.45, 0.67, 1.5, 2.2):
             grid = t_true[1] + np.linspace(-0.3, 0.3, 121)
@@ -239,14 +263,16 @@ def section_asimov(base, truths, ways) -> dict:
             problem = fit.make_problem(truth, measurements(s), starts=starts, k_r=k_r)
             loss, lams = [], []
             for f in factors:
-                r = fit.fit(problem.fix("K_w", K_w * f), None, progress=False, uncertainty="none", scan=None)
+                r = fit.fit(
+                    problem.fix("K_w", K_w * f), None, progress=False, uncertainty="none", start_quadrants=False
+                )
                 loss.append(r.loss)
                 lams.append(r.estimates["lambda"] / lam)
                 log(f"asimov {name} {way} K_w x{f:.3f}: loss {r.loss:.3f}, lambda x{lams[-1]:.4f}")
             delta = np.asarray(loss) - min(0.0, min(loss))
             intervals = {
-                key: dict(zip(("low", "high"), fit.profile_interval(factors, delta, level)))
-                for key, level in fit.PROFILE_LEVELS.items()
+                key: dict(zip(("low", "high"), profile_interval(factors, delta, level)))
+                for key, level in PROFILE_LEVELS.items()
             }
             log(f"asimov {name} {way}: K_w 68% [x{intervals['68']['low']}, x{intervals['68']['high']}]")
             out[f"{name}/{way}"] = {
@@ -352,9 +378,9 @@ def section_optax(base, steps=300, learning_rate=0.05) -> dict:
     s = synth.synthesize(base.with_overrides(TRUTHS["perturbed"]), n_probes=N_PROBES, seed=0)
     problem = fit.make_problem(base, measurements(s), ("K_w", "lambda"), starts="prior", k_r="known")
     theta0 = jnp.zeros(len(problem.refs))
-    fit.fit(problem, theta0, max_steps=2, progress=False, uncertainty="none", scan=None)  # compile
+    fit.fit(problem, theta0, max_steps=2, progress=False, uncertainty="none", start_quadrants=False)  # compile
     t0 = time.perf_counter()
-    lm = fit.fit(problem, theta0, progress=False, uncertainty="none", scan=None)
+    lm = fit.fit(problem, theta0, progress=False, uncertainty="none", start_quadrants=False)
     t_lm = time.perf_counter() - t0
     fit.value_and_grad(theta0, problem)[0].block_until_ready()  # compile
     opt = optax.adam(learning_rate)

@@ -51,6 +51,12 @@ def register(sub) -> None:
     p.add_argument("--draws", type=positive_int, default=8, metavar="N", help="draws of the start (8)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the start draws (0)")
     p.add_argument("--jacobian", choices=("secant", "local"), default="secant", help="how J is taken (secant)")
+    p.add_argument(
+        "--kr",
+        choices=("known", "prior"),
+        default="known",
+        help="k_r held (known) or a nuisance with its prior (prior: also the shift of each estimate per ln k_r)",
+    )
     p.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout")
     p.set_defaults(run=run)
 
@@ -87,6 +93,7 @@ def run(args) -> int:
         n_draws=args.draws,
         seed=args.seed,
         jacobian=args.jacobian,
+        k_r=args.kr,
         progress=progress_enabled(),
     )
     if args.json:

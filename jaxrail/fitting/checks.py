@@ -14,7 +14,7 @@ from jaxrail.fitting.problem import Problem, predict_jit
 from jaxrail.solve.results import ResultCode
 
 
-def profile(problem: Problem, result: FitResult, name: str = "K_w", values=None, *, max_steps: int = 40) -> dict:
+def profile(problem: Problem, result: FitResult, name: str = "K_w", values=None, *, max_steps: int = 60) -> dict:
     """The loss profile along one parameter on a grid (for figures; the
     intervals are root-found, `jaxrail.fitting.intervals`): at each value [SI]
     the other parameters are refitted, warm-started from the neighbour.
@@ -52,7 +52,7 @@ def resampled_refits(
     *,
     seed: int = 0,
     resample_starts: bool = True,
-    max_steps: int = 40,
+    max_steps: int = 60,
     scan: Sequence[float] | None = None,
 ) -> dict:
     """Check the Laplace standard errors by refits of resampled data.

@@ -23,7 +23,9 @@ jacobian="local" takes forward-mode autodiff at the point.
 The expected 95% interval of a log parameter is exp(+-1.96 sd), a width
 factor exp(3.92 sd) between its ends. Which probes matter: for each probe,
 the expected sd of ln K_w and ln lambda with that probe left out (and the
-per-probe Fisher information about each, averaged over the draws).
+per-probe Fisher information about each, averaged over the draws). With
+k_r="prior", each set also gives how far a k_r held wrong by one unit of
+ln k_r moves the other estimates (linearised: -F_oo^-1 F_o,kr).
 """
 
 from __future__ import annotations
@@ -167,14 +169,20 @@ def design(
 
     rows = []
     for ds in sets:
-        sd = _sd(info(ds))
-        rows.append(
-            {
-                "diagnostics": list(ds),
-                "sd": dict(zip(names, sd.tolist())),
-                "width_95": {n: _width(problem.refs[k].log, sd[k]) for k, n in enumerate(names)},
-            }
-        )
+        F = info(ds)
+        sd = _sd(F)
+        row = {
+            "diagnostics": list(ds),
+            "sd": dict(zip(names, sd.tolist())),
+            "width_95": {n: _width(problem.refs[k].log, sd[k]) for k, n in enumerate(names)},
+        }
+        if "k_r" in names:
+            # a k_r held wrong by d(ln k_r) moves the others' estimates by -F_oo^-1 F_o,kr d(ln k_r) (linearised)
+            j = names.index("k_r")
+            o = [k for k in range(p) if k != j]
+            shift = -np.linalg.solve(F[np.ix_(o, o)], F[o, j])  # the priors are diagonal: F_o,kr is data only
+            row["shift_per_ln_k_r"] = {names[k]: float(v) for k, v in zip(o, shift)}
+        rows.append(row)
     probes = []
     base = [d for d in ("current", "arrivals", "wear") if d in DIAGNOSTICS]
     full = _sd(info(base))

@@ -140,7 +140,7 @@ def profile_intervals(
     names: Sequence[str] | None = None,
     levels: Sequence[float] = LEVELS,
     *,
-    max_steps: int = 40,
+    max_steps: int = 60,
     progress: bool = False,
     check_lower: bool = True,
 ) -> dict:
@@ -190,15 +190,16 @@ def fit_with_intervals(
     names: Sequence[str] | None = None,
     levels: Sequence[float] = LEVELS,
     fit_kwargs: dict | None = None,
-    max_steps: int = 40,
     progress: bool = False,
 ) -> tuple[FitResult, dict]:
     """`fit` and then `profile_intervals`; where a profile finds a lower
     minimum, refit from it (without a scan) and start the intervals again
     (at most MAX_RESTARTS times; the intervals' "restarts" says how many)."""
     kwargs = dict(fit_kwargs or {})
+    max_steps = kwargs.get("max_steps", 60)  # the fit's own: one compiled solve for all
     result = clamp_to_priors(problem, fit(problem, progress=progress, **kwargs), kwargs)
     kwargs.pop("scan", None)
+    kwargs["start_quadrants"] = False  # a restart goes on from the better point found
     restarts = 0
     while True:
         try:
@@ -232,7 +233,9 @@ def clamp_to_priors(problem: Problem, result: FitResult, fit_kwargs: dict) -> Fi
     if not out.any():
         return result
     held = {n: float(np.clip(result.phi[j], lower[j], upper[j])) for j, n in enumerate(problem.names) if out[j]}
-    phi, loss, _, steps, reason = held_fit(problem, np.clip(result.phi, lower, upper), held)
+    phi, loss, _, steps, reason = held_fit(
+        problem, np.clip(result.phi, lower, upper), held, max_steps=fit_kwargs.get("max_steps", 60)
+    )
     clamped = _fit_result(
         problem, phi, loss, reason, result.iterations + steps, fit_kwargs.get("uncertainty", "secant")
     )

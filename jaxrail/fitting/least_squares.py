@@ -36,6 +36,13 @@ from jaxrail.solve.results import ResultCode
 DEFAULT_SCAN = tuple(np.linspace(-2.0, 2.0, 7))  # log offsets of K_w for the scan: x0.14 .. x7.4
 
 
+# optimistix's Cauchy termination of Levenberg-Marquardt, on phi and on the loss: 1e-3 in phi is
+# 0.1% of a log parameter or 0.001 prior sigma of the start, far inside any interval, and at a
+# minimum it moves the loss by ~1e-6; with 1e-4 the profile refits of the hidden-check data set 0
+# took 38-41 steps each (docs/fitting.md, "Cost")
+LM_TOL = 1e-3
+
+
 def progress_enabled() -> bool:
     """Progress on stderr only for a terminal, and not when TQDM_DISABLE is set."""
     if os.environ.get("TQDM_DISABLE", "").strip() not in ("", "0"):
@@ -83,7 +90,7 @@ def _solver(rtol: float, atol: float):
     return optx.LevenbergMarquardt(rtol=rtol, atol=atol, verbose=_verbose)
 
 
-def held_fit(problem: Problem, phi0, held: dict, *, max_steps: int = 40, rtol: float = 1e-4, atol: float = 1e-4):
+def held_fit(problem: Problem, phi0, held: dict, *, max_steps: int = 60, rtol: float = LM_TOL, atol: float = LM_TOL):
     """The fit of the other parameters with those of `held` ({name: phi})
     held: (phi, loss, converged, steps, reason); reason "converged",
     "max_steps" (optimistix's nonlinear_max_steps_reached) or "failed". The
@@ -181,12 +188,13 @@ def fit(
     phi0=None,
     *,
     max_steps: int = 60,
-    rtol: float = 1e-4,
-    atol: float = 1e-4,
+    rtol: float = LM_TOL,
+    atol: float = LM_TOL,
     progress: bool = False,
     uncertainty: str = "secant",
     scan: Sequence[float] | None = None,
     scan_param: str = "K_w",
+    start_quadrants: bool = True,
 ) -> FitResult:
     """Fit `problem` by Levenberg-Marquardt from phi0 (default 0: the
     scenario's values); rtol/atol: optimistix's Cauchy termination on phi
@@ -199,6 +207,12 @@ def fit(
     the best. Without the wear diagnostic the loss is nearly flat and rough
     along the K_w-lambda valley, so a fit from one starting point can stop in
     a local minimum far from the global one (docs/fitting.md).
+    start_quadrants: where the lateral start (x0, theta0) is fitted with its
+    prior, fit from each of the four starts (x0, theta0) = centre +- 1 prior
+    sigma (phi0 of the others) and keep the lowest: the loss has a minimum
+    per lean side and sign of the tilt (M10 behaviour 2: mirrored starts give
+    mirrored motion, which only the wear tells apart), and a fit from one
+    start stays in its own (docs/fitting.md).
     Converged means optimistix's termination test passed (not
     `nonlinear_max_steps_reached`) and the model launch at the estimate
     reaches the muzzle.
@@ -224,14 +238,29 @@ def fit(
         phi0 = others[best]
         values = np.asarray(problem.values(jnp.asarray(others)))[:, j] if len(others) else np.zeros(0)
         scanned = {"name": scan_param, "values": values, "loss": losses}
-    bar = tqdm.tqdm(total=max_steps, desc="least squares", unit="step", leave=False, disable=not progress)
-    _Progress.bar = bar
-    try:
-        phi, final_loss, ok, steps, reason = held_fit(problem, phi0, {}, max_steps=max_steps, rtol=rtol, atol=atol)
-    finally:
-        _Progress.bar = None
-        bar.close()
-    result = _fit_result(problem, phi, final_loss, reason, steps, uncertainty)
+    starts = [phi0]
+    nuis = [problem.names.index(n) for n in ("x0", "theta0") if n in problem.nuisance]
+    if start_quadrants and len(nuis) == 2:
+        starts = []
+        for sx, st in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+            q = np.array(phi0, dtype=float)
+            q[nuis] = np.asarray(problem.prior_mean)[nuis] + np.array([sx, st]) / np.asarray(problem.prior_weight)[nuis]
+            starts.append(q)
+    best, total = None, 0
+    for k, q in enumerate(starts):
+        desc = "least squares" + (f" from start {k + 1}/{len(starts)}" if len(starts) > 1 else "")
+        bar = tqdm.tqdm(total=max_steps, desc=desc, unit="step", leave=False, disable=not progress)
+        _Progress.bar = bar
+        try:
+            out = held_fit(problem, q, {}, max_steps=max_steps, rtol=rtol, atol=atol)
+        finally:
+            _Progress.bar = None
+            bar.close()
+        total += out[3]
+        if best is None or (out[1] < best[1] and np.isfinite(out[1])):
+            best = out
+    phi, final_loss, ok, _, reason = best
+    result = _fit_result(problem, phi, final_loss, reason, total, uncertainty)
     result.wall_time = time.perf_counter() - t0
     if scanned is not None:
         values = np.append(scanned["values"], result.estimates[scan_param])

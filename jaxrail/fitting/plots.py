@@ -124,8 +124,7 @@ def plot_corner(posterior, path, truths: dict | None = None):
             if j == 0 and i > 0:
                 ax.set_ylabel(label[i])
     fig.suptitle(
-        f"NUTS: {posterior.values.shape[0]} chains x {posterior.values.shape[1]} draws, "
-        f"{int(div.sum())} divergences"
+        f"NUTS: {posterior.values.shape[0]} chains x {posterior.values.shape[1]} draws, {int(div.sum())} divergences"
     )
     fig.tight_layout()
     return save_figure(fig, path)

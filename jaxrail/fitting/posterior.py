@@ -173,34 +173,26 @@ def _mass_matrix(result: FitResult, transform: _Transform, z_hat) -> np.ndarray:
     return (v * w) @ v.T
 
 
-def sample(
-    problem: Problem,
-    result: FitResult,
+def nuts(
+    logdensity,
+    z_hat,
+    inv_mass,
     *,
     draws: int,
-    chains: int = 4,
-    warmup: int | None = None,
+    chains: int,
+    warmup: int,
     seed: int = 0,
     max_doublings: int = MAX_DOUBLINGS,
     progress: bool = False,
-) -> Posterior:
-    """NUTS draws of the posterior of `problem`, started from the fit `result`
-    (see the module docstring). warmup: step-size tuning draws per chain
-    (default draws // 2, at least 10), discarded."""
-    import time
-
+) -> dict:
+    """NUTS (blackjax) on `logdensity` (z -> float, differentiable by JAX):
+    `chains` chains vmapped, started at z_hat plus a draw from half of
+    `inv_mass` (the inverse mass matrix, dense), step size tuned per chain by
+    dual averaging over `warmup` draws (discarded). Returns z (chains, draws,
+    p), diverging, acceptance, n_steps (chains, draws) and step_size (chains,)."""
     import blackjax
     import tqdm
 
-    t0 = time.perf_counter()
-    warmup = max(draws // 2, 10) if warmup is None else int(warmup)
-    lower, upper = np.asarray(problem.lower), np.asarray(problem.upper)
-    bounded = np.isfinite(lower) & np.isfinite(upper)
-    transform = _Transform(jnp.asarray(lower), jnp.asarray(upper), jnp.asarray(bounded))
-    phi_hat = np.clip(result.phi, np.where(bounded, lower, -np.inf), np.where(bounded, upper, np.inf))
-    z_hat = np.asarray(transform.z(jnp.asarray(phi_hat)))
-    inv_mass = _mass_matrix(result, transform, jnp.asarray(z_hat))
-    logdensity = log_density(problem, transform)
     kernel = blackjax.mcmc.nuts.build_kernel()
     da_init, da_update, da_final = blackjax.adaptation.step_size.dual_averaging_adaptation(TARGET_ACCEPTANCE)
     inv_mass_j = jnp.asarray(inv_mass)
@@ -208,17 +200,11 @@ def sample(
     def one(key, state, step):
         return kernel(key, state, logdensity, step, inv_mass_j, max_num_doublings=max_doublings)
 
-    @jax.jit
-    def step_all(keys, states, steps):
-        return jax.vmap(one)(keys, states, steps)
-
-    @jax.jit
-    def init_all(z):
-        return jax.vmap(lambda q: blackjax.mcmc.nuts.init(q, logdensity))(z)
-
+    step_all = jax.jit(jax.vmap(one))
+    init_all = jax.jit(jax.vmap(lambda q: blackjax.mcmc.nuts.init(q, logdensity)))
     rng = np.random.default_rng(seed)
-    chol = np.linalg.cholesky(inv_mass)
-    z0 = z_hat + 0.5 * rng.standard_normal((chains, len(z_hat))) @ chol.T
+    chol = np.linalg.cholesky(np.asarray(inv_mass))
+    z0 = np.asarray(z_hat) + 0.5 * rng.standard_normal((chains, len(z_hat))) @ chol.T
     states = init_all(jnp.asarray(z0))
     key = jax.random.PRNGKey(seed)
     da = jax.vmap(da_init)(jnp.ones(chains))
@@ -235,16 +221,59 @@ def sample(
         div.append(np.asarray(info.is_divergent))
         acc.append(np.asarray(info.acceptance_rate))
         nsteps.append(np.asarray(info.num_integration_steps))
-    z = np.stack(zs, axis=1)  # (chains, draws, p)
-    phi = np.asarray(transform.phi(jnp.asarray(z)))
+    return {
+        "z": np.stack(zs, axis=1),
+        "diverging": np.stack(div, axis=1),
+        "acceptance": np.stack(acc, axis=1),
+        "n_steps": np.stack(nsteps, axis=1),
+        "step_size": np.asarray(step),
+    }
+
+
+def sample(
+    problem: Problem,
+    result: FitResult,
+    *,
+    draws: int,
+    chains: int = 4,
+    warmup: int | None = None,
+    seed: int = 0,
+    max_doublings: int = MAX_DOUBLINGS,
+    progress: bool = False,
+) -> Posterior:
+    """NUTS draws of the posterior of `problem`, started from the fit `result`
+    (see the module docstring). warmup: step-size tuning draws per chain
+    (default draws // 2, at least 10), discarded."""
+    import time
+
+    t0 = time.perf_counter()
+    warmup = max(draws // 2, 10) if warmup is None else int(warmup)
+    lower, upper = np.asarray(problem.lower), np.asarray(problem.upper)
+    bounded = np.isfinite(lower) & np.isfinite(upper)
+    transform = _Transform(jnp.asarray(lower), jnp.asarray(upper), jnp.asarray(bounded))
+    phi_hat = np.clip(result.phi, np.where(bounded, lower, -np.inf), np.where(bounded, upper, np.inf))
+    z_hat = np.asarray(transform.z(jnp.asarray(phi_hat)))
+    inv_mass = _mass_matrix(result, transform, jnp.asarray(z_hat))
+    out = nuts(
+        log_density(problem, transform),
+        z_hat,
+        inv_mass,
+        draws=draws,
+        chains=chains,
+        warmup=warmup,
+        seed=seed,
+        max_doublings=max_doublings,
+        progress=progress,
+    )
+    phi = np.asarray(transform.phi(jnp.asarray(out["z"])))
     values = np.asarray(problem.values(jnp.asarray(phi)))
     return Posterior(
         names=problem.names,
         values=values,
-        diverging=np.stack(div, axis=1),
-        acceptance=np.stack(acc, axis=1),
-        steps=np.stack(nsteps, axis=1),
-        step_size=np.asarray(step),
+        diverging=out["diverging"],
+        acceptance=out["acceptance"],
+        steps=out["n_steps"],
+        step_size=out["step_size"],
         warmup=warmup,
         wall_time=time.perf_counter() - t0,
         log_names=tuple(r.name for r in problem.refs if r.log),

@@ -8,6 +8,7 @@ are behind @pytest.mark.slow (numbers in docs/fitting.md).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax
@@ -76,15 +77,15 @@ def test_parameter_names():
 def test_values_round_trip_and_setting():
     sc = load_scenario(example=4)
     data = fit.Measurements(*(jnp.linspace(0, 1e-3, 20),) * 2, jnp.array([0.2, 0.4]), jnp.array([1e-3, 2e-3]), 1.0, 1.0)
-    problem = fit.make_problem(sc, data, ["K_w", "lambda", "circuit.U0"])
+    problem = fit.make_problem(sc, data, ["K_w", "lambda", "circuit.U0"], k_r="prior")
     assert problem.names == ("K_w", "lambda", "U0", "x0", "theta0", "k_r")
-    theta = jnp.array([0.3, -0.2, 0.01, 0.5, -1.0, 0.7])
-    values = problem.values(theta)
-    np.testing.assert_allclose(problem.theta(values), theta, rtol=1e-12, atol=1e-15)
+    phi = jnp.array([0.3, -0.2, 0.01, 0.5, -1.0, 0.7])
+    values = problem.values(phi)
+    np.testing.assert_allclose(problem.phi(values), phi, rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(values[:3], [0.05 * np.exp(0.3), 0.01 * np.exp(-0.2), 11e3 * np.exp(0.01)])
     np.testing.assert_allclose(values[3:5], [1e-4 + 0.5e-4, np.radians(0.1) - np.radians(0.1)], atol=1e-18)
-    np.testing.assert_allclose(values[5], 1e6 * np.exp(0.7))  # k_r: theta 0 at the prior's median (M9: 1e6)
-    p, s = problem.model(theta)
+    np.testing.assert_allclose(values[5], 2e6 * np.exp(0.7))  # k_r: phi 0 at the prior's median, the scenario's (M9)
+    p, s = problem.model(phi)
     assert float(p.wear.K_w) == pytest.approx(float(values[0]))
     assert float(p.friction.lam) == pytest.approx(float(values[1]))
     np.testing.assert_allclose(p.circuit.U0, float(values[2]))
@@ -134,11 +135,11 @@ def test_loss_gradient_matches_finite_differences():
     s = synth.synthesize(sc, current_noise=0.0, arrival_noise=0.0, n_probes=4, dt=5e-6)
     data = measurements(s.current, s.arrivals)
     problem = fit.make_problem(sc, data, starts="known", k_r="known", rtol=1e-11, atol=1e-13)
-    theta = jnp.array([0.3, -0.2])
-    _, g_rev = fit.value_and_grad(theta, problem)
-    g_fwd = fit.jacobian(theta, problem).T @ fit.residuals(theta, problem)
+    phi = jnp.array([0.3, -0.2])
+    _, g_rev = fit.value_and_grad(phi, problem)
+    g_fwd = fit.jacobian(phi, problem).T @ fit.residuals(phi, problem)
     h = 2e-3
-    steps = [(fit.loss_jit(theta + h * e, problem), fit.loss_jit(theta - h * e, problem)) for e in np.eye(2)]
+    steps = [(fit.loss_jit(phi + h * e, problem), fit.loss_jit(phi - h * e, problem)) for e in np.eye(2)]
     fd = np.array([(up - down) / (2 * h) for up, down in steps])
     for g in (np.asarray(g_rev), np.asarray(g_fwd)):
         rel = np.abs(g - fd) / np.abs(fd)
@@ -171,136 +172,180 @@ def test_noise_free_data_give_back_the_truth(files):
     assert r.estimates["x0"] == pytest.approx(1e-4, abs=0.02 * r.std_errors["x0"])
 
 
-@pytest.fixture(scope="module")
-def cli_fit(files, tmp_path_factory):
-    """`jaxrail fit --kr known --json --plot` on the synthetic files: (stdout, plot path).
-
-    k_r known: the files' k_r is the scenario's (2e6, `jaxrail synth`), and the
-    0.5 m barrel carries almost no information on k_r (with the default k_r
-    prior its standard error is the prior's to 2e-6, and the fit ends near
-    the prior's median), so the default fit here would only be the fit at
-    another k_r. The k_r nuisance is checked in test_cli_k_r_nuisance_and_held."""
+def _run_cli(args):
     import contextlib
     import io
 
-    plot = tmp_path_factory.mktemp("fit") / "fit.png"
-    args = ["fit", "--example", "4", "--current", str(files / "current.csv"), "--bdot", str(files / "bdot.csv")]
-    args += ["--set", SHORT[0], "--json", "--plot", str(plot), "--scan", "3", "--kr", "known"]
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
-        assert cli.main(args) == 0
-    return out.getvalue(), plot
+        rc = cli.main(args)
+    return rc, out.getvalue()
 
 
-def test_cli_fit_json_profile_and_plot(cli_fit):
-    out, plot = cli_fit
+@pytest.fixture(scope="module")
+def cli_fit(wear_files, tmp_path_factory):
+    """`jaxrail fit --wear --json --plot` on the synthetic files: (exit code, stdout, plot path)."""
+    plot = tmp_path_factory.mktemp("fit") / "fit.png"
+    f = wear_files
+    args = ["fit", "--example", "4", "--current", str(f / "current.csv"), "--bdot", str(f / "bdot.csv")]
+    args += ["--wear", str(f / "wear.csv"), "--set", SHORT[0], "--json", "--plot", str(plot)]
+    rc, out = _run_cli(args)
+    return rc, out, plot
+
+
+def test_synth_writes_wear_and_a_probe_at_the_muzzle(wear_files):
+    truth = json.loads((wear_files / "truth.json").read_text())
+    w = fit.load_wear(wear_files / "wear.csv")
+    assert w.corners == fit.WEAR_CORNERS and np.all(w.sigma == 10e-6)
+    true = np.array([truth["wear"][c] for c in fit.WEAR_CORNERS])
+    assert np.all(true > 0) and np.all(np.abs(w.depth - true) < 5 * 10e-6)  # 5 sigma of the stated noise
+    arr = load_arrivals(wear_files / "bdot.csv")
+    np.testing.assert_allclose(arr.positions, [0.1, 0.2, 0.3, 0.4, 0.5])
+    # the muzzle probe's arrival is the exit time (to its noise, 0.5 us)
+    assert abs(arr.times[-1] - truth["exit_time_s"]) < 5 * 0.5e-6
+    assert truth["k_r"] == 2e6 and truth["noise"]["wear_m"] == 10e-6
+
+
+def test_cli_fit_json_intervals_and_plot(cli_fit, wear_files):
+    rc, out, plot = cli_fit
+    assert rc == 0
     result = json.loads(out)  # exactly one JSON object on stdout
-    for key in ("estimates", "std_errors", "correlation", "loss", "iterations", "converged", "wall_time"):
-        assert key in result
-    assert set(result["estimates"]) == {"K_w", "lambda", "x0", "theta0"}
-    assert result["converged"] is True and result["iterations"] > 0 and result["wall_time"] > 0
-    assert result["kr"] == "known" and result["k_r_held"] == 2e6 and set(result["nuisance"]) == {"x0", "theta0"}
-    assert result["nuisance"]["x0"]["prior"] == {"centre": pytest.approx(1e-4), "sigma": pytest.approx(1e-4)}
-    assert result["nuisance"]["x0"]["estimate"] == result["estimates"]["x0"]
-    for n in ("K_w", "lambda"):
-        assert result["std_errors"][n] > 0
-    c = result["correlation"]
-    assert c["K_w"]["K_w"] == pytest.approx(1.0) and c["K_w"]["lambda"] == pytest.approx(c["lambda"]["K_w"])
-    assert abs(c["K_w"]["lambda"]) < 1
+    names = {"K_w", "lambda", "x0", "theta0"}
+    assert set(result["estimates"]) == names and set(result["intervals_95"]) == names == set(result["identified"])
+    assert result["converged"] is True and result["result"] == "converged" and result["wear"] is True
+    assert result["kr"] == "known" and result["k_r_held"] == 2e6  # docs/model.md M9: the scenario's k_r
+    assert result["n_wear"] == 2 and result["n_probes"] == 5
+    assert result["priors"]["K_w"] == {"kind": "log_uniform", "low": 1e-3, "high": 1.0}
+    assert result["priors"]["x0"]["kind"] == "normal"
+    for n in names:
+        lo95, hi95 = result["intervals_95"][n]
+        lo68, hi68 = result["intervals_68"][n]
+        assert lo95 < lo68 < result["estimates"][n] < hi68 < hi95, n  # nested, around the estimate
+    truth = json.loads((wear_files / "truth.json").read_text())
     assert 0.85 < result["reduced_chi2"] < 1.15  # the stated noise is the noise in the files
-    # the scan's profile: K_w at the estimate is its minimum, the intervals nest
-    scan = result["scan"]
-    assert len(scan["values"]) == 4 and min(scan["delta_loss"]) == 0.0
-    iv = result["profile_intervals"]["K_w"]
-    for level in ("68", "95"):
-        lo, hi = iv[level]["low"], iv[level]["high"]
-        assert (lo is None or lo < result["estimates"]["K_w"]) and (hi is None or result["estimates"]["K_w"] < hi)
-    assert iv["95"]["low"] is None or (iv["68"]["low"] is not None and iv["95"]["low"] <= iv["68"]["low"])
-    assert iv["95"]["high"] is None or (iv["68"]["high"] is not None and iv["68"]["high"] <= iv["95"]["high"])
+    assert set(result["chi2_parts"]) == {"current", "arrivals", "wear"}
+    w = result["prediction"]["wear"]
+    assert abs(w["front_right"] - truth["wear"]["front_right"]) < 5 * 10e-6
     assert plot.stat().st_size > 10_000
 
 
-def _cli_json(args):
-    import contextlib
-    import io
+def test_interval_ends_are_where_the_profile_crosses(cli_fit, wear_files):
+    """The reported ends of K_w's and lambda's intervals: the refitted
+    profile there lies 0.5 (68%) and 1.92 (95%) above the optimum, to the
+    root finder's tolerance in phi (XTOL) times the profile's slope."""
+    from jaxrail.fitting.intervals import XTOL, half_quantile
 
-    out = io.StringIO()
-    with contextlib.redirect_stdout(out):
-        assert cli.main(args) == 0
-    return json.loads(out.getvalue())
+    result = json.loads(cli_fit[1])
+    f = wear_files
+    data = fit.Measurements.from_records(
+        load_current(f / "current.csv"), load_arrivals(f / "bdot.csv"), 2e3, 0.5e-6, fit.load_wear(f / "wear.csv")
+    )
+    problem = fit.make_problem(load_scenario(example=4, overrides=SHORT), data)
+    phi_hat = np.asarray(problem.phi(jnp.array([result["estimates"][n] for n in problem.names])))
+    for n in ("K_w", "lambda"):
+        j = problem.names.index(n)
+        for level in ("68", "95"):
+            q = half_quantile(int(level) / 100)
+            for end in result[f"intervals_{level}"][n]:
+                x = float(np.log(end / float(problem.reference[j])))
+                _, loss, ok, *_ = fit.held_fit(problem, phi_hat, {n: x})
+                slope = 2 * q / abs(x - phi_hat[j])  # the secant of a parabola from the optimum (0) to q
+                assert ok and abs((loss - result["loss"]) - q) < 3 * XTOL * slope + 0.02, (n, level, end, loss)
 
 
-def test_cli_k_r_nuisance_and_held(files, tmp_path):
-    """By default k_r is a nuisance parameter (estimate, standard error and
-    prior in `nuisance`); it is held, not fitted, with --kr known or with a
-    k_r of --set or --config, and --kr prior keeps it a nuisance over a --set
-    value. Short fits (no scan, 2 steps): only what is fitted is checked here."""
-    from jaxrail.cli.fit import _kr_prior, kr_mode
+def test_cli_fit_not_converged_exits_1_with_its_json(wear_files, capsys):
+    f = wear_files
+    args = ["fit", "--example", "4", "--current", str(f / "current.csv"), "--bdot", str(f / "bdot.csv")]
+    args += ["--set", SHORT[0], "--json", "--max-steps", "1", "--intervals", "none"]
+    rc, out = _run_cli(args)
+    result = json.loads(out)
+    assert rc == 1 and result["converged"] is False and "ran out of steps" in result["result"]
+    assert "not converged" in capsys.readouterr().err
 
-    base = ["fit", "--example", "4", "--current", str(files / "current.csv"), "--bdot", str(files / "bdot.csv")]
-    base += ["--set", SHORT[0], "--json", "--scan", "0", "--max-steps", "2"]
-    held = _cli_json(base + ["--set", "contact.k_r=1e6"])
-    assert held["kr"] == "known" and held["k_r_held"] == 1e6
-    assert "k_r" not in held["estimates"] and set(held["nuisance"]) == {"x0", "theta0"}
-    default = _cli_json(base)
-    assert default["kr"] == "prior" and "k_r_held" not in default
-    assert set(default["estimates"]) == {"K_w", "lambda", "x0", "theta0", "k_r"}
-    assert set(default["nuisance"]) == {"x0", "theta0", "k_r"} and set(default["correlation"]["K_w"]) >= {"k_r"}
-    kr = default["nuisance"]["k_r"]
-    assert kr["estimate"] == default["estimates"]["k_r"] and kr["std_error"] == default["std_errors"]["k_r"] > 0
-    # docs/model.md M9's k_r at the median, jaxrail's 2e6 two sigma away
-    assert kr["prior"] == {"median": pytest.approx(1e6), "sigma_log": pytest.approx(np.log(2.0) / 2)}
+
+def test_cli_k_r_known_by_default_and_prior_around_the_scenario(wear_files):
+    """k_r (M4) is held at the scenario's value unless --kr prior, whose
+    log-normal prior has the scenario's k_r as median (docs/model.md M9)."""
+    from jaxrail.cli.fit import _kr_prior
+
+    f = wear_files
+    base = ["fit", "--example", "4", "--current", str(f / "current.csv"), "--bdot", str(f / "bdot.csv")]
+    base += ["--set", SHORT[0], "--json", "--max-steps", "2", "--intervals", "none"]
+    held = json.loads(_run_cli(base + ["--set", "contact.k_r=1e6"])[1])
+    assert held["kr"] == "known" and held["k_r_held"] == 1e6 and "k_r" not in held["estimates"]
+    prior = json.loads(_run_cli(base + ["--kr", "prior"])[1])
+    assert set(prior["estimates"]) == {"K_w", "lambda", "x0", "theta0", "k_r"}
+    kr = prior["nuisance"]["k_r"]
+    assert kr["prior"] == {
+        "kind": "log_normal",
+        "median": pytest.approx(2e6),
+        "sigma_log": pytest.approx(np.log(2) / 2),
+    }
     assert 0 < kr["std_error_relative"] <= np.log(2.0) / 2 * (1 + 1e-9)  # the data can only narrow the prior
-
-    class Args:
-        kr, set, config = None, [], None
-
-    a = Args()
-    assert kr_mode(a) == "prior"
-    a.set = ["wear.K_w=0.07", "contact.k_r = 1.5e6"]
-    assert kr_mode(a) == "known"
-    cfg = tmp_path / "s.toml"
-    cfg.write_text("[contact]\nk_r = 1.2e6\n")
-    a.set, a.config = [], str(cfg)
-    assert kr_mode(a) == "known"
-    a.kr = "prior"
-    assert kr_mode(a) == "prior"
-    a.kr, a.config = "known", None
-    assert kr_mode(a) == "known"
     assert _kr_prior("1e6,0.5") == (1e6, 0.5)
     with pytest.raises(SystemExit):
         cli.main(base + ["--kr-prior", "1e6,-1"])
 
 
-def test_profile_interval_of_a_parabola():
-    x = np.linspace(-3, 3, 13)
-    lo, hi = fit.profile_interval(x, 0.5 * x**2, 0.5)
-    assert lo == pytest.approx(-1.0, abs=0.05) and hi == pytest.approx(1.0, abs=0.05)
-    assert fit.profile_interval(x, np.where(x < 0, 0.0, 0.5 * x**2), 0.5) == (None, pytest.approx(1.0, abs=0.05))
+def test_priors_are_proper_overridable_and_checked():
+    sc = load_scenario(example=4, overrides=SHORT)
+    data = fit.Measurements(*(jnp.linspace(0, 1e-3, 20),) * 2, jnp.array([0.2, 0.4]), jnp.array([1e-3, 2e-3]), 1.0, 1.0)
+    pr = fit.make_problem(sc, data)
+    lo, hi = fit.DEFAULT_PRIORS["K_w"]
+    np.testing.assert_allclose(pr.values(pr.lower)[0], lo) and np.testing.assert_allclose(pr.values(pr.upper)[0], hi)
+    # the issue's hidden truths lie inside with room to spare
+    assert lo * 5 <= 0.01 and 0.1 * 5 <= hi
+    assert fit.DEFAULT_PRIORS["lambda"][0] * 5 <= 0.006 and 0.02 * 4 <= fit.DEFAULT_PRIORS["lambda"][1]
+    own = fit.make_problem(sc, data, priors={"K_w": (0.01, 0.5)})
+    assert own.prior()["K_w"] == {"kind": "log_uniform", "low": pytest.approx(0.01), "high": pytest.approx(0.5)}
+    assert float(own.log_prior(jnp.zeros(4))) == 0.0
+    assert float(own.log_prior(jnp.array([np.log(0.6 / 0.05), 0, 0, 0]))) == -np.inf
+    for bad, msg in [({"K_w": (0.1, 0.01)}, "low < high"), ({"K_w": (0.06, 0.5)}, "outside its prior range")]:
+        with pytest.raises(fit.FitError, match=msg):
+            fit.make_problem(sc, data, priors=bad)
+    with pytest.raises(fit.FitError, match="not fitted"):
+        fit.make_problem(sc, data, priors={"U0": (1.0, 2.0)})
+
+
+def test_svd_covariance_reports_infinite_variance_along_a_null_direction():
+    rng = np.random.default_rng(0)
+    J = rng.standard_normal((50, 3))
+    np.testing.assert_allclose(fit.svd_covariance(J), np.linalg.inv(J.T @ J), rtol=1e-10)
+    J[:, 2] = J[:, 0] - J[:, 1]  # the third parameter moves the data like the first minus the second
+    cov = fit.svd_covariance(J)
+    assert np.all(np.isinf(np.diag(cov)))  # all three touch the null direction: none has a finite variance
+    K = np.column_stack([J[:, :2], np.zeros(50)])  # a parameter the data do not see at all
+    cov = fit.svd_covariance(K)
+    assert np.isinf(cov[2, 2]) and np.all(np.isfinite(cov[:2, :2]))
+    np.testing.assert_allclose(cov[:2, :2], np.linalg.inv(K[:, :2].T @ K[:, :2]), rtol=1e-10)
 
 
 def test_known_starts_are_held():
     sc = load_scenario(example=4, overrides=SHORT)
     data = fit.Measurements(*(jnp.linspace(0, 1e-3, 20),) * 2, jnp.array([0.2, 0.4]), jnp.array([1e-3, 2e-3]), 1.0, 1.0)
-    problem = fit.make_problem(sc, data, starts="known", k_r="known")
+    problem = fit.make_problem(sc, data, starts="known")
     assert problem.names == ("K_w", "lambda") and problem.nuisance == ()
     assert float(problem.start.x0) == pytest.approx(1e-4)
     assert float(problem.params.contact.k_r) == pytest.approx(2e6)  # the scenario's
-    both = fit.make_problem(sc, data, ["K_w", "x0"], k_r="known")  # x0 named: fitted once, with its prior
+    both = fit.make_problem(sc, data, ["K_w", "x0"])  # x0 named: fitted once, with its prior
     assert both.names == ("K_w", "x0", "theta0")
     np.testing.assert_array_equal(both.prior_weight, [0.0, 1.0, 1.0])
-    # k_r: a nuisance parameter with a log-normal prior by default; named, fitted once with it
-    kr = fit.make_problem(sc, data, ["K_w", "contact.k_r"], starts="known", k_r_prior=(1e6, 0.5))
+    # k_r: a nuisance parameter with a log-normal prior with --kr prior; named, fitted once with it
+    kr = fit.make_problem(sc, data, ["K_w", "contact.k_r"], starts="known", k_r="prior", k_r_prior=(1e6, 0.5))
     assert kr.names == ("K_w", "k_r") and kr.nuisance == ("k_r",)
     np.testing.assert_allclose(kr.reference, [0.05, 1e6])
     np.testing.assert_allclose(kr.prior_weight, [0.0, 2.0])
-    assert kr.prior() == {"k_r": {"median": pytest.approx(1e6), "sigma_log": pytest.approx(0.5)}}
-    free = fit.make_problem(sc, data, ["K_w", "contact.k_r"], starts="known", k_r="known")  # named, no prior
+    assert kr.prior()["k_r"] == {"kind": "log_normal", "median": pytest.approx(1e6), "sigma_log": pytest.approx(0.5)}
+    free = fit.make_problem(sc, data, ["K_w", "contact.k_r"], starts="known")  # named, no prior
     assert free.names == ("K_w", "k_r") and free.nuisance == () and float(free.reference[1]) == pytest.approx(2e6)
+    assert free.prior()["k_r"] == {"kind": "flat"}
     with pytest.raises(fit.FitError, match="k_r must be"):
         fit.make_problem(sc, data, k_r="fixed")
     with pytest.raises(fit.FitError, match="positive median"):
-        fit.make_problem(sc, data, k_r_prior=(1e6, 0.0))
+        fit.make_problem(sc, data, k_r="prior", k_r_prior=(1e6, 0.0))
+    with pytest.raises(fit.FitError, match="wear.enabled = false"):
+        wear = dataclasses.replace(data, wear=jnp.ones(1), sigma_wear=jnp.ones(1), wear_index=(0,))
+        fit.make_problem(load_scenario(example=1, overrides=SHORT), wear, ["lambda"])
 
 
 # --------------------------------------------------------------------------
@@ -309,22 +354,22 @@ def test_known_starts_are_held():
 
 
 @pytest.mark.slow
-def test_recovery_full_barrel_perturbed_truth():
-    """No.04 starts, 2 kA current noise, 0.5 us arrival noise, 12 probes, truth
-    K_w x1.5, lambda x0.8: the truth lies within the stated uncertainty (K_w's
-    95% profile interval, lambda's 3 standard errors). The issue's 10% / 35%
-    are not what these data can promise (docs/fitting.md: the K_w-lambda
-    valley is flat to a loss rise of ~1 from K_w x0.2 to x1.3)."""
+def test_recovery_full_barrel_with_wear():
+    """The issue's configuration on jaxrail's own data: No.04, 2 kA, 0.5 us,
+    12 probes every 0.25 m (the last at the muzzle), both corners' wear at
+    10 um, the start a nuisance: ln K_w within 0.6 and ln lambda within 0.4
+    of the truth (about three local standard deviations of these
+    diagnostics, docs/fitting.md), and the 95% profile intervals no wider
+    than x4 (K_w) and x2 (lambda)."""
     base = load_scenario(example=4)
     truth = base.with_overrides({"wear": {"K_w": 0.075}, "friction": {"lambda": 0.008}})
-    s = synth.synthesize(truth, n_probes=12, seed=1)
-    # k_r known: jaxrail's own data, k_r as in the scenario (as these numbers were measured, docs/fitting.md)
-    r = fit.fit(fit.make_problem(base, measurements(s.current, s.arrivals), k_r="known"), progress=False)
+    s = synth.synthesize(truth, positions=np.arange(1, 13) * 0.25, seed=1)
+    data = fit.Measurements.from_records(s.current, s.arrivals, 2e3, 0.5e-6, s.wear)
+    r, iv = fit.fit_with_intervals(fit.make_problem(base, data), names=["K_w", "lambda"])
     assert r.converged
-    iv = r.scan["intervals"]["K_w"]["95"]
-    assert (iv["low"] is None or iv["low"] < 0.075) and (iv["high"] is None or 0.075 < iv["high"])
-    assert abs(np.log(r.estimates["lambda"] / 0.008)) < 3 * r.std_errors_log["lambda"]
-    assert abs(r.estimates["lambda"] / 0.008 - 1) < 0.25
+    assert abs(np.log(r.estimates["K_w"] / 0.075)) < 0.6 and abs(np.log(r.estimates["lambda"] / 0.008)) < 0.4
+    (klo, khi), (llo, lhi) = iv["intervals"]["95"]["K_w"], iv["intervals"]["95"]["lambda"]
+    assert khi / klo < 4 and lhi / llo < 2
 
 
 @pytest.mark.slow
@@ -333,7 +378,7 @@ def test_laplace_errors_match_refits_and_profile(files):
     problem = fit.make_problem(
         base, measurements(load_current(files / "current.csv"), load_arrivals(files / "bdot.csv")), k_r="known"
     )
-    r = fit.fit(problem, progress=False, scan=None)
+    r = fit.fit(problem, progress=False)
     check = fit.resampled_refits(problem, r, n=16, seed=7, resample_starts=True)
     assert check["n"] >= 14
     for n in ("lambda", "x0"):
