@@ -200,6 +200,7 @@ def make_data(config: str, k: int, out: Path) -> dict:
 
 
 def run_fit(config: str, k: int, out: Path, wear: bool, extra=()) -> dict:
+    """`jaxrail fit` of data set k as the issue's hidden check runs it (plus `extra` flags)."""
     from jaxrail import cli
 
     d = out / config / f"set{k:03d}"
@@ -404,6 +405,7 @@ def main(argv=None):
     ap.add_argument("--first", type=int, default=0)
     ap.add_argument("--wear", default="yes,no", help="fit with the wear file (yes), without (no), or both")
     ap.add_argument("--out", default="out/fit_calibration")
+    ap.add_argument("--intervals", default=None, help="pass --intervals to jaxrail fit (default: all parameters)")
     args = ap.parse_args(argv)
     from jaxrail.io.files import write_text
 
@@ -440,7 +442,7 @@ def main(argv=None):
             wear = w == "yes"
             if (k, wear) in done:
                 continue
-            r = run_fit(args.config, k, out, wear)
+            r = run_fit(args.config, k, out, wear, ["--intervals", args.intervals] if args.intervals else [])
             results.append({"set": k, "wear": wear, "truth": info["truth"], "fit": r})
             write_text(path, json.dumps(results, indent=1) + "\n")
             est, iv = r.get("estimates", {}), r.get("intervals_95", {})

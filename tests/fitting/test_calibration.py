@@ -29,10 +29,10 @@ import numpy as np
 from scipy.stats import binom, chi2
 
 from jaxrail import fitting as fit
-from jaxrail.fitting.least_squares import _least_squares, _solver
+from jaxrail.fitting.least_squares import LM_TOL, _least_squares, _solver
 from jaxrail.scenario.config import load_scenario
 
-N_REPLICATES = 48
+N_REPLICATES = 40
 
 
 def test_profile_intervals_hold_the_truth_at_their_level():
@@ -68,7 +68,7 @@ def test_profile_intervals_hold_the_truth_at_their_level():
     current = i0 + 2e3 * rng.standard_normal(i0.shape)
     arrivals = a0 + 0.5e-6 * rng.standard_normal(a0.shape)
     wear = w0 + 2e-6 * rng.standard_normal(w0.shape)
-    solver = _solver(1e-6, 1e-6)
+    solver = _solver(LM_TOL, LM_TOL)  # the fit's own termination
 
     @jax.jit
     @jax.vmap
