@@ -221,12 +221,12 @@ def run(args) -> int:
             raise InputError(f"--intervals: {n!r} is not fitted (fitted: {', '.join(problem.names)})")
     walls = {}
     t0 = time.perf_counter()
-    _stage(progress, ("scan of K_w, then " if scan else "") + "least squares")
     kwargs = {"max_steps": args.max_steps, "scan": scan}
-    if names:
-        _stage(progress, f"intervals of {', '.join(names)} (profile likelihood)")
-    result, iv = fit.fit_with_intervals(problem, names=names, fit_kwargs=kwargs, progress=progress)
-    walls["fit_and_intervals"] = time.perf_counter() - t0
+    result, iv = fit.fit_with_intervals(
+        problem, names=names, fit_kwargs=kwargs, progress=progress, stage=lambda text: _stage(progress, text)
+    )
+    walls["least_squares"] = result.wall_time  # scan, starts and restarts
+    walls["intervals"] = time.perf_counter() - t0 - result.wall_time
     out = result.to_dict()
     out.update(
         intervals_95=iv["intervals"]["95"],

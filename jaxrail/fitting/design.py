@@ -85,8 +85,8 @@ def _jacobians(problem, phi, sigmas, method: str) -> dict:
 def _sd(F: np.ndarray) -> np.ndarray:
     w, v = np.linalg.eigh(0.5 * (F + F.T))
     inv = np.where(w > 1e-12 * max(w.max(), 1e-300), 1.0 / np.where(w > 0, w, 1.0), np.inf)
-    with np.errstate(invalid="ignore"):
-        var = (v**2 * inv).sum(axis=1)
+    var = np.where(v**2 > 0, v**2 * np.where(np.isinf(inv), 1.0, inv), 0.0)
+    var = np.where((v**2 > 1e-16) & np.isinf(inv)[None, :], np.inf, var).sum(axis=1)
     return np.sqrt(var)
 
 

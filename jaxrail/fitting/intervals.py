@@ -191,17 +191,23 @@ def fit_with_intervals(
     levels: Sequence[float] = LEVELS,
     fit_kwargs: dict | None = None,
     progress: bool = False,
+    stage=None,
 ) -> tuple[FitResult, dict]:
     """`fit` and then `profile_intervals`; where a profile finds a lower
     minimum, refit from it (without a scan) and start the intervals again
-    (at most MAX_RESTARTS times; the intervals' "restarts" says how many)."""
+    (at most MAX_RESTARTS times; the intervals' "restarts" says how many).
+    stage: called with a line of text as each stage starts (progress)."""
+    stage = stage or (lambda text: None)
     kwargs = dict(fit_kwargs or {})
     max_steps = kwargs.get("max_steps", 60)  # the fit's own: one compiled solve for all
+    stage(("scan of K_w, then " if kwargs.get("scan") else "") + "least squares")
     result = clamp_to_priors(problem, fit(problem, progress=progress, **kwargs), kwargs)
     kwargs.pop("scan", None)
     kwargs["start_quadrants"] = False  # a restart goes on from the better point found
     restarts = 0
     while True:
+        if names is None or len(names):
+            stage(f"intervals of {', '.join(problem.names if names is None else names)} (profile likelihood)")
         try:
             iv = profile_intervals(
                 problem,
@@ -215,6 +221,7 @@ def fit_with_intervals(
             break
         except LowerMinimum as lower:
             restarts += 1
+            stage(f"a profile found a lower minimum (loss {lower.loss:.6g}): least squares from there")
             wall = result.wall_time
             result = clamp_to_priors(problem, fit(problem, lower.phi, progress=progress, **kwargs), kwargs)
             result.wall_time += wall

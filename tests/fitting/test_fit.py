@@ -9,6 +9,7 @@ are behind @pytest.mark.slow (numbers in docs/fitting.md).
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 
 import jax
@@ -388,3 +389,23 @@ def test_laplace_errors_match_refits_and_profile(files):
     )
     d = np.array(prof["delta_loss"])
     assert abs(d[1]) < 1e-3 and np.all(d[[0, 2]] > 0.25) and np.all(d[[0, 2]] < 1.0)  # Laplace: 0.5 at 1 se
+
+
+def test_progress_only_on_a_terminal_and_not_with_tqdm_disable(monkeypatch):
+    from jaxrail.fitting.least_squares import progress_enabled
+
+    class Tty:
+        def isatty(self):
+            return True
+
+        def write(self, text):
+            return len(text)
+
+    monkeypatch.delenv("TQDM_DISABLE", raising=False)
+    monkeypatch.setattr("sys.stderr", Tty())
+    assert progress_enabled()
+    monkeypatch.setenv("TQDM_DISABLE", "1")
+    assert not progress_enabled()
+    monkeypatch.delenv("TQDM_DISABLE")
+    monkeypatch.setattr("sys.stderr", io.StringIO())  # a file or pipe: no progress
+    assert not progress_enabled()
