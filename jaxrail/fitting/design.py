@@ -6,8 +6,17 @@ about phi = (ln K_w, ln lambda, and the nuisance start x0, theta0 in prior
 sigmas; k_r too with `k_r="prior"`), averaged over `n_draws` draws of the
 start from its prior (N(scenario's start, 0.1 mm / 0.1 deg)):
 
-    F = mean over draws of J^T J  +  the nuisance priors' precision,
-    expected sd = sqrt(diag(F^-1))   (F inverted by its eigendecomposition)
+    F_d = J_d^T J_d + the nuisance priors' precision   (draw d of the start)
+    expected sd = median over the draws of sqrt(diag(F_d^-1))
+                  (each F_d inverted by its eigendecomposition)
+
+and beside it (`sd_of_mean_fisher`) the sd of the averaged information,
+sqrt(diag((mean_d F_d)^-1)). The two differ by far here: the K_w-lambda-start
+degeneracy points another way for each start, so the average of the F_d is
+well conditioned where no single F_d is; but a shot has one start, and its
+data carry only that start's F_d, so the median of the per-draw sd is the
+expected uncertainty of one shot and the averaged-Fisher one a lower bound
+(Jensen).
 
 J is the Jacobian of the whitened predictions (current samples every `dt`
 over the launch, arrival times at `positions`, both corners' front wear at
@@ -22,8 +31,9 @@ jacobian="local" takes forward-mode autodiff at the point.
 
 The expected 95% interval of a log parameter is exp(+-1.96 sd), a width
 factor exp(3.92 sd) between its ends. Which probes matter: for each probe,
-the expected sd of ln K_w and ln lambda with that probe left out (and the
-per-probe Fisher information about each, averaged over the draws). With
+the median over the draws of how much sd(ln K_w) and sd(ln lambda) grow
+with that probe left out (current, arrivals and wear), and the per-probe
+Fisher information about each alone, averaged over the draws. With
 k_r="prior", each set also gives how far a k_r held wrong by one unit of
 ln k_r moves the other estimates (linearised: -F_oo^-1 F_o,kr).
 """
@@ -33,12 +43,14 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxrail.fitting.measurement import WEAR_CORNERS, Measurements
-from jaxrail.fitting.problem import DEFAULT_START_SIGMA, make_problem, predict_jit
+from jaxrail.fitting.problem import DEFAULT_START_SIGMA, _predict, make_problem, predict_jit
 
 DIAGNOSTICS = ("current", "arrivals", "wear", "muzzle_velocity")
 
@@ -55,8 +67,9 @@ DEFAULT_SETS = (
 SECANT_STEPS = {"K_w": 0.1, "lambda": 0.1, "x0": 0.5, "theta0": 0.5, "k_r": 0.1}  # [phi]
 
 
-def _whitened(problem, phi, sigmas):
-    pred = predict_jit(problem, phi)
+def _whitened(problem, phi, sigmas, forward: bool = False):
+    # forward: inside jax.jacfwd, through diffrax.ForwardMode (its default adjoint has a custom_vjp)
+    pred = _predict(problem, phi, diffrax.ForwardMode()) if forward else predict_jit(problem, phi)
     s_i, s_t, s_w, s_v = sigmas
     return {
         "current": pred.current / s_i,
@@ -68,7 +81,7 @@ def _whitened(problem, phi, sigmas):
 
 def _jacobians(problem, phi, sigmas, method: str) -> dict:
     if method == "local":
-        jac = jax.jacfwd(lambda q: _whitened(problem, q, sigmas))(jnp.asarray(phi))
+        jac = eqx.filter_jit(jax.jacfwd(lambda q, pr: _whitened(pr, q, sigmas, True)))(jnp.asarray(phi), problem)
         return {k: np.asarray(v) for k, v in jac.items()}
     cols = {k: [] for k in DIAGNOSTICS}
     for k, name in enumerate(problem.names):
@@ -157,45 +170,51 @@ def design(
         phi[nuis] = rng.standard_normal(2)  # the start from its prior, in prior sigmas
         jacs.append(_jacobians(problem, phi, sigmas, jacobian))
 
-    def info(ds, drop_probe=None):
-        F = np.zeros((p, p))
-        for J in jacs:
-            for d in ds:
-                Jd = J[d]
-                if d == "arrivals" and drop_probe is not None:
-                    Jd = np.delete(Jd, drop_probe, axis=0)
-                F += Jd.T @ Jd
-        return F / len(jacs) + prior_precision
+    def info(J, ds, drop_probe=None):
+        F = np.array(prior_precision)
+        for d in ds:
+            Jd = J[d]
+            if d == "arrivals" and drop_probe is not None:
+                Jd = np.delete(Jd, drop_probe, axis=0)
+            F += Jd.T @ Jd
+        return F
+
+    def sd_per_draw(ds, drop_probe=None):
+        """Median over the draws of each draw's own expected sd, and the sd of the averaged Fisher."""
+        sds = np.array([_sd(info(J, ds, drop_probe)) for J in jacs])
+        mean_f = np.mean([info(J, ds, drop_probe) for J in jacs], axis=0)
+        return np.median(sds, axis=0), _sd(mean_f), sds
 
     rows = []
     for ds in sets:
-        F = info(ds)
-        sd = _sd(F)
+        sd, sd_mean, sds = sd_per_draw(ds)
         row = {
             "diagnostics": list(ds),
             "sd": dict(zip(names, sd.tolist())),
             "width_95": {n: _width(problem.refs[k].log, sd[k]) for k, n in enumerate(names)},
+            "sd_range": {n: [float(sds[:, k].min()), float(sds[:, k].max())] for k, n in enumerate(names)},
+            "sd_of_mean_fisher": dict(zip(names, sd_mean.tolist())),
         }
         if "k_r" in names:
-            # a k_r held wrong by d(ln k_r) moves the others' estimates by -F_oo^-1 F_o,kr d(ln k_r) (linearised)
+            # a k_r held wrong by d(ln k_r) moves the others' estimates by -F_oo^-1 F_o,kr d(ln k_r)
+            # (linearised, the median over the draws; the priors are diagonal: F_o,kr is data only)
             j = names.index("k_r")
             o = [k for k in range(p) if k != j]
-            shift = -np.linalg.solve(F[np.ix_(o, o)], F[o, j])  # the priors are diagonal: F_o,kr is data only
-            row["shift_per_ln_k_r"] = {names[k]: float(v) for k, v in zip(o, shift)}
+            shifts = [-np.linalg.solve(F[np.ix_(o, o)], F[o, j]) for F in (info(J, ds) for J in jacs)]
+            row["shift_per_ln_k_r"] = {names[k]: float(v) for k, v in zip(o, np.median(shifts, axis=0))}
         rows.append(row)
     probes = []
-    base = [d for d in ("current", "arrivals", "wear") if d in DIAGNOSTICS]
-    full = _sd(info(base))
+    base = ["current", "arrivals", "wear"]
+    full = sd_per_draw(base)[2]
     for m, q in enumerate(pos):
-        sd = _sd(info(base, drop_probe=m))
+        sds = sd_per_draw(base, drop_probe=m)[2]
+        grow = np.median(sds / full, axis=0) - 1
         fi = np.mean([J["arrivals"][m] ** 2 for J in jacs], axis=0)
         probes.append(
             {
                 "position": float(q),
-                "sd_without": {n: float(sd[names.index(n)]) for n in ("K_w", "lambda")},
-                "sd_increase_without": {
-                    n: float(sd[names.index(n)] / full[names.index(n)] - 1) for n in ("K_w", "lambda")
-                },
+                "sd_without": {n: float(np.median(sds[:, names.index(n)])) for n in ("K_w", "lambda")},
+                "sd_increase_without": {n: float(grow[names.index(n)]) for n in ("K_w", "lambda")},
                 "fisher": {n: float(fi[names.index(n)]) for n in ("K_w", "lambda")},
             }
         )

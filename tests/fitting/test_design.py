@@ -64,3 +64,18 @@ def test_design_bad_input_is_one_line(capsys):
         assert len(err) == 1 and message in err[0]
     assert cli.main(["design", "--example", "1"]) == 2
     assert "wear.enabled = false" in capsys.readouterr().err
+
+
+def test_design_local_jacobian():
+    """--jacobian local (forward-mode autodiff at the point, through
+    diffrax.ForwardMode): the same keys and the same invariant (the wear
+    never widens an expected interval)."""
+    out = io.StringIO()
+    args = BASE + ["--json", "--jacobian", "local", "--diagnostics", "current,arrivals"]
+    with contextlib.redirect_stdout(out):
+        assert cli.main(args + ["--diagnostics", "current,arrivals,wear"]) == 0
+    d = json.loads(out.getvalue())
+    assert d["jacobian"] == "local" and d["secant_steps"] is None
+    without, with_wear = (r["sd"] for r in d["sets"])
+    for n in d["parameters"]:
+        assert 0 < with_wear[n] <= without[n] * (1 + 1e-9), n

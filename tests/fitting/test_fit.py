@@ -129,12 +129,13 @@ def test_arrival_times_and_their_implicit_gradient():
 def test_loss_gradient_matches_finite_differences():
     """d(loss)/d(log K_w, log lambda), reverse (RecursiveCheckpointAdjoint) and
     forward (ForwardMode Jacobian, J^T r) against central differences in log
-    space, at tight solver tolerances. (The start x0, theta0 is excluded: its
+    space, at tight solver tolerances; the loss has current, arrivals and both
+    corners' wear at the muzzle (1 um sigma, so that the wear terms weigh). (The start x0, theta0 is excluded: its
     gradient misses the sensitivity reset when the armature sticks again after
     its first motion, about 0.3% here; docs/fitting.md.)"""
     sc = load_scenario(example=4, overrides=SHORT + ["solver.max_steps=100000"])
-    s = synth.synthesize(sc, current_noise=0.0, arrival_noise=0.0, n_probes=4, dt=5e-6)
-    data = measurements(s.current, s.arrivals)
+    s = synth.synthesize(sc, current_noise=0.0, arrival_noise=0.0, n_probes=4, dt=5e-6, wear_sigma=1e-6)
+    data = fit.Measurements.from_records(s.current, s.arrivals, 2e3, 0.5e-6, s.wear)  # the wear residuals too (M7)
     problem = fit.make_problem(sc, data, starts="known", k_r="known", rtol=1e-11, atol=1e-13)
     phi = jnp.array([0.3, -0.2])
     _, g_rev = fit.value_and_grad(phi, problem)
@@ -190,7 +191,7 @@ def cli_fit(wear_files, tmp_path_factory):
     f = wear_files
     args = ["fit", "--example", "4", "--current", str(f / "current.csv"), "--bdot", str(f / "bdot.csv")]
     args += ["--wear", str(f / "wear.csv"), "--set", SHORT[0], "--json", "--plot", str(plot)]
-    rc, out = _run_cli(args)
+    rc, out = _run_cli(args + ["--intervals", "K_w,lambda,x0"])  # theta0's as x0's (the default: all), at less cost
     return rc, out, plot
 
 
@@ -211,8 +212,9 @@ def test_cli_fit_json_intervals_and_plot(cli_fit, wear_files):
     rc, out, plot = cli_fit
     assert rc == 0
     result = json.loads(out)  # exactly one JSON object on stdout
-    names = {"K_w", "lambda", "x0", "theta0"}
-    assert set(result["estimates"]) == names and set(result["intervals_95"]) == names == set(result["identified"])
+    names = {"K_w", "lambda", "x0"}
+    assert set(result["estimates"]) == names | {"theta0"}
+    assert set(result["intervals_95"]) == names == set(result["identified"]) == set(result["intervals_68"])
     assert result["converged"] is True and result["result"] == "converged" and result["wear"] is True
     assert result["kr"] == "known" and result["k_r_held"] == 2e6  # docs/model.md M9: the scenario's k_r
     assert result["n_wear"] == 2 and result["n_probes"] == 5
@@ -252,6 +254,12 @@ def test_interval_ends_are_where_the_profile_crosses(cli_fit, wear_files):
                 _, loss, ok, *_ = fit.held_fit(problem, phi_hat, {n: x})
                 slope = 2 * q / abs(x - phi_hat[j])  # the secant of a parabola from the optimum (0) to q
                 assert ok and abs((loss - result["loss"]) - q) < 3 * XTOL * slope + 0.02, (n, level, end, loss)
+
+
+def test_intervals_option():
+    from jaxrail.cli.fit import _intervals
+
+    assert _intervals("all") is None and _intervals("none") == [] and _intervals("K_w, lambda") == ["K_w", "lambda"]
 
 
 def test_cli_fit_not_converged_exits_1_with_its_json(wear_files, capsys):
