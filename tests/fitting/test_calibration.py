@@ -36,7 +36,9 @@ N_REPLICATES = 40
 
 
 def test_profile_intervals_hold_the_truth_at_their_level():
-    sc = load_scenario(example=4, overrides=["launcher.L_b=0.3"])
+    # a step budget for this short launch (a few hundred steps): vmapped, the dense solution's buffer
+    # is max_steps long per replicate and tangent, 10 GB at the default 16384
+    sc = load_scenario(example=4, overrides=["launcher.L_b=0.3", "solver.max_steps=2048"])
     rng = np.random.default_rng(20260)
     truths = np.column_stack(
         [np.exp(rng.uniform(np.log(0.01), np.log(0.1), N_REPLICATES)), rng.uniform(0.006, 0.02, N_REPLICATES)]
