@@ -248,7 +248,11 @@ def test_interval_ends_are_where_the_profile_crosses(cli_fit):
         ref = 0.05 if n == "K_w" else 0.01  # the scenario's value: phi = ln(value / reference)
         for level in ("68", "95"):
             q = half_quantile(int(level) / 100)
+            bounds = (result["priors"][n]["low"], result["priors"][n]["high"])
             for end in result[f"intervals_{level}"][n]:
+                if any(end == pytest.approx(b, rel=1e-12) for b in bounds):
+                    assert not result["identified"][n] or level == "68"  # open to the prior: said so at 95%
+                    continue
                 x = np.log(end / ref)
                 near = np.abs(phi - x) <= 2 * XTOL
                 assert np.any(near & (delta < q)) and np.any(near & (delta >= q)), (n, level, end)
