@@ -242,4 +242,6 @@ def _width(log: bool, sd: float) -> float:
     """The expected 95% interval's width: a factor hi/lo for a log parameter, hi - lo (phi units) else."""
     if not math.isfinite(sd):
         return math.inf
-    return math.exp(2 * 1.96 * sd) if log else 2 * 1.96 * sd
+    if log:
+        return math.exp(2 * 1.96 * sd) if 2 * 1.96 * sd < 700 else math.inf  # beyond float64: inf (JSON null)
+    return 2 * 1.96 * sd
