@@ -8,7 +8,16 @@ import argparse
 import math
 import sys
 
-from jaxrail.cli._common import add_scenario_args, nonneg_int, positive_float, positive_int, scenario_from_args
+from jaxrail.cli._common import (
+    add_force,
+    add_scenario_args,
+    figure_file,
+    nonneg_int,
+    output_file,
+    positive_float,
+    positive_int,
+    scenario_from_args,
+)
 
 HELP = """Fit model parameters to diagnostics by Levenberg-Marquardt through the
 simulation, with profile-likelihood intervals (see docs/fitting.md).
@@ -170,6 +179,7 @@ def register(sub) -> None:
     p.add_argument("--refits", type=nonneg_int, default=0, metavar="N", help="check the errors by N resampled refits")
     p.add_argument("--plot", metavar="FIT.png", help="draw data, fit and residuals (and FIT_corner.png: posterior)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout")
+    add_force(p)
     p.set_defaults(run=run)
 
 
@@ -188,6 +198,8 @@ def run(args) -> int:
     from jaxrail.physics.constants import DEG
 
     scenario = scenario_from_args(args)
+    args.plot = figure_file(args.plot, "--plot", args)  # format and destination, before the fit
+    args.posterior_out = output_file(args.posterior_out, "--posterior-out", args)
     current = load_current(args.current, drift=args.drift)
     arrivals = load_arrivals(args.bdot)
     wear = load_wear(args.wear) if args.wear else None

@@ -15,12 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxrail.errors import DiagnosticsError
+from jaxrail.errors import DiagnosticsError, excerpt
 from jaxrail.fitting.measurement import WEAR_CORNERS
-from jaxrail.io.files import write_text
+from jaxrail.io.files import read_text_checked, write_text
 
 WEAR_HEADER = ("corner", "wear_depth_m", "sigma_m")
 
+MAX_WEAR_BYTES = 1 << 20  # a wear file has two rows; a larger one is refused before it is read
 MAX_WEAR = 0.05  # [m]: a front worn deeper than 5 cm is no armature of this model (um or mm given as m?)
 
 
@@ -36,22 +37,15 @@ class WearData:
 
 def load_wear(path: str | Path) -> WearData:
     """Read and validate a wear file (see the module docstring)."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise DiagnosticsError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise DiagnosticsError(f"{path}: is a directory, expected a CSV file") from None
-    except UnicodeDecodeError:
-        raise DiagnosticsError(f"{path}: not a text file") from None
+    text = read_text_checked(path, "wear file", MAX_WEAR_BYTES, DiagnosticsError)
     rows = [(j + 1, line.strip()) for j, line in enumerate(text.splitlines())]
     rows = [(j, line) for j, line in rows if line and not line.startswith("#")]
     if not rows:
         raise DiagnosticsError(f"{path}: empty file (expected the header {','.join(WEAR_HEADER)} and data rows)")
     header = tuple(h.strip() for h in rows[0][1].split(","))
     if header != WEAR_HEADER:
-        raise DiagnosticsError(f"{path}: header {rows[0][1]!r} is not a wear file (expected {','.join(WEAR_HEADER)})")
+        expected = ",".join(WEAR_HEADER)
+        raise DiagnosticsError(f"{path}: header {excerpt(rows[0][1])} is not a wear file (expected {expected})")
     corners, depth, sigma = [], [], []
     for j, line in rows[1:]:
         cells = [c.strip() for c in line.split(",")]
@@ -59,7 +53,8 @@ def load_wear(path: str | Path) -> WearData:
             raise DiagnosticsError(f"{path}:{j}: {len(cells)} values, but the header has 3 columns")
         corner = cells[0]
         if corner not in WEAR_CORNERS:
-            raise DiagnosticsError(f"{path}:{j}: unknown corner {corner!r} (expected {' or '.join(WEAR_CORNERS)})")
+            known = " or ".join(WEAR_CORNERS)
+            raise DiagnosticsError(f"{path}:{j}: unknown corner {excerpt(corner)} (expected {known})")
         if corner in corners:
             raise DiagnosticsError(f"{path}:{j}: corner {corner!r} given twice")
         values = []
@@ -67,7 +62,7 @@ def load_wear(path: str | Path) -> WearData:
             try:
                 v = float(cell)
             except ValueError:
-                raise DiagnosticsError(f"{path}:{j}: {name} {cell!r} is not a number") from None
+                raise DiagnosticsError(f"{path}:{j}: {name} {excerpt(cell)} is not a number") from None
             if not math.isfinite(v):
                 raise DiagnosticsError(f"{path}:{j}: {name} is not finite ({cell})")
             values.append(v)

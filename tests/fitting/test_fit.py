@@ -229,6 +229,11 @@ def test_cli_fit_json_intervals_and_plot(cli_fit, wear_files):
     assert set(result["chi2_parts"]) == {"current", "arrivals", "wear"}
     w = result["prediction"]["wear"]
     assert abs(w["front_right"] - truth["wear"]["front_right"]) < 5 * 10e-6
+    # the loss is half chi^2 plus the start's Gaussian priors (weight 1/sigma);
+    # the log-uniform priors of K_w and lambda are flat in the fitted log
+    nuisance = result["nuisance"].values()
+    prior = sum(((v["estimate"] - v["prior"]["centre"]) / v["prior"]["sigma"]) ** 2 for v in nuisance)
+    assert result["loss"] == pytest.approx(0.5 * result["chi2"] + 0.5 * prior, rel=1e-12)
     assert plot.stat().st_size > 10_000
 
 

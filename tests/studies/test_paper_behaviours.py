@@ -228,16 +228,27 @@ def test_batched_runs_equal_single_simulate(runs):
 
 
 def test_examples_command_writes_figures_table_and_one_json_object(runs, tmp_path, monkeypatch, capsys):
+    """`jaxrail examples` on the fixture's runs (paper.run_examples replaced):
+    it asks for all eleven examples with the --set overrides, and writes what
+    it got."""
+    import inspect
+
     from jaxrail import cli
 
     calls = []
+    signature = inspect.signature(paper.run_examples)
 
-    def fake_run_examples(**kwargs):
-        calls.append(kwargs)
+    def fake_run_examples(*args, **kwargs):
+        bound = signature.bind(*args, **kwargs)  # a call the real one would refuse fails here
+        bound.apply_defaults()
+        calls.append(dict(bound.arguments))
         return runs
 
     monkeypatch.setattr(paper, "run_examples", fake_run_examples)
     assert cli.main(["examples", "--out", str(tmp_path), "--json"]) == 0
+    assert len(calls) == 1
+    assert tuple(calls[0]["numbers"]) == tuple(range(1, 12)) and list(calls[0]["overrides"]) == []
+    assert calls[0]["n_save"] is None  # the figures' default output times
     out = json.loads(capsys.readouterr().out)
     assert list(out) == [f"{no:02d}" for no in range(1, 12)]
     fields = set(Summary.__dataclass_fields__)
@@ -254,3 +265,38 @@ def test_examples_command_writes_figures_table_and_one_json_object(runs, tmp_pat
     assert json.loads((tmp_path / "summaries.json").read_text()) == out
     assert not list(tmp_path.glob(".*.tmp"))
     assert math.isfinite(out["08"]["lean_mean"])
+    # --set reaches every example, in order; without --json, a table of the eleven
+    assert cli.main(["examples", "--set", "contact.k_r=2e6", "--set", "friction.mu_d=0.06"]) == 0
+    assert len(calls) == 2 and list(calls[1]["overrides"]) == ["contact.k_r=2e6", "friction.mu_d=0.06"]
+    assert tuple(calls[1]["numbers"]) == tuple(range(1, 12))
+    rows = capsys.readouterr().out.splitlines()[1:]
+    assert [r.split()[0] for r in rows] == [f"{no:02d}" for no in range(1, 12)]
+    assert float(rows[3].split()[1]) == pytest.approx(runs[4].summary["muzzle_velocity"], abs=0.006)
+
+
+def test_examples_command_with_a_failed_example_exits_1_and_writes_nothing(runs, tmp_path, monkeypatch, capsys):
+    """An example short of the muzzle (issue 14, item 1): '-' for what it
+    did not reach, one line on stderr, exit 1, no figures or Table 4."""
+    import dataclasses
+
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from jaxrail import cli
+    from jaxrail.solve.results import ResultCode
+
+    failed = dict(runs)
+    sol = runs[3].solution
+    summary = eqx.tree_at(
+        lambda s: (s.result, s.muzzle_velocity, s.exit_time),
+        sol.summary,
+        (jnp.asarray(ResultCode.NO_EXIT, jnp.int32), jnp.asarray(jnp.nan), jnp.asarray(jnp.nan)),
+    )
+    failed[3] = dataclasses.replace(runs[3], solution=eqx.tree_at(lambda s: s.summary, sol, summary))
+    monkeypatch.setattr(paper, "run_examples", lambda **kw: failed)
+    assert cli.main(["examples", "--out", str(tmp_path)]) == 1
+    cap = capsys.readouterr()
+    row = next(line for line in cap.out.splitlines() if line.startswith("03"))
+    assert row.split()[1] == "-" and row.split()[-1] == "no_exit"
+    assert "No.03 did not reach the muzzle (no_exit)" in cap.err and "nothing written to" in cap.err
+    assert not list(tmp_path.iterdir())
