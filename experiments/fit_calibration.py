@@ -18,6 +18,8 @@ M7). Configurations:
 - hidden: the full 3 m barrel, 12 probes every 0.25 m (the last at the
   muzzle): the configuration of the issue's acceptance data;
 - short: a 1 m barrel, 4 probes every 0.25 m (the last at the muzzle);
+- start04: as hidden, but No.04's own start (x0 0.1 mm, theta0 0.1 deg),
+  fitted with `--example 04` alone: the issue's done-when check;
 - batch: a 0.5 m barrel, 2 probes (0.25 m and the muzzle), for the 50+ data
   sets that 2 shared cores allow, fitted in vmapped batches (`batch`).
 
@@ -73,7 +75,10 @@ CONFIGS = {
     "hidden": {"L_b": 3.0, "positions": np.arange(1, 13) * 0.25, "extra": []},
     "short": {"L_b": 1.0, "positions": np.arange(1, 5) * 0.25, "extra": ["--set", "launcher.L_b=1"]},
     "batch": {"L_b": 0.5, "positions": np.array([0.25, 0.5]), "extra": ["--set", "launcher.L_b=0.5"]},
+    # the issue's done-when check: No.04's own start (0.1 mm, 0.1 deg), fitted with --example 04 as it is
+    "start04": {"L_b": 3.0, "positions": np.arange(1, 13) * 0.25, "extra": [], "start04": True},
 }
+RESTART_DROP = 0.05  # jaxrail.fitting.intervals: a profile point this far below the optimum restarts the fit
 SEED0 = 1700  # data set k uses numpy seed SEED0 + k (truth, start and noise)
 
 
@@ -172,6 +177,8 @@ def make_data(config: str, k: int, out: Path) -> dict:
     cfg = CONFIGS[config]
     truth, rng = draw(k)
     p = model_numpy.example_params(4)  # No.04: wear on (M10); k_r 2e6 (M9)
+    if cfg.get("start04"):
+        truth.update(x0=float(p["x0"]), theta0=float(p["theta0"]))  # the drawn start not used
     p.update(L_b=cfg["L_b"], **truth)
     t0 = time.perf_counter()
     t, i_clean, arr_clean, t_exit, wear, v_exit = independent_launch(p, cfg["positions"])
@@ -204,7 +211,8 @@ def run_fit(config: str, k: int, out: Path, wear: bool, extra=()) -> dict:
     from jaxrail import cli
 
     d = out / config / f"set{k:03d}"
-    argv = ["fit", "--example", "04", "--set", "start.x0=0", "--set", "start.theta0=0"]
+    argv = ["fit", "--example", "04"]
+    argv += [] if CONFIGS[config].get("start04") else ["--set", "start.x0=0", "--set", "start.theta0=0"]
     argv += [*CONFIGS[config]["extra"], "--current", str(d / "current.csv"), "--bdot", str(d / "bdot.csv")]
     argv += (["--wear", str(d / "wear.csv")] if wear else []) + list(extra) + ["--json"]
     buf = io.StringIO()
@@ -265,10 +273,23 @@ def table(results: list[dict], names=("K_w", "lambda", "x0", "theta0")) -> str:
     return "\n".join(lines)
 
 
-def batch(sets, wear: bool, out: Path) -> list[dict]:
-    """Vmapped fits of data sets `sets` of config batch (see the module
-    docstring): per set the truth, the optimum, W at the truth, and the
-    Laplace sd of each parameter."""
+BATCH_STEPS = 4096  # the 0.5 m launch takes well under this; vmapped, the dense buffer is max_steps long per replicate
+
+
+def current_cut(out: Path, sets) -> float:
+    """The current's last sample time of config batch: 0.98 x the shortest
+    last arrival over `sets`, one value for every chunk, so that all chunks
+    share one compilation."""
+    return 0.98 * min(make_data("batch", k, out)["exit_time_s"] for k in sets)
+
+
+def batch(sets, wear: bool, out: Path, t_cut: float, chunk: int) -> list[dict]:
+    """Vmapped fits of data sets `sets` (at most `chunk`; padded to `chunk`
+    by repeating the first, so that every chunk has one shape and one
+    compilation) of config batch (see the module docstring): per set the
+    truth, the optimum, W at the truth, and the Laplace sd of each parameter.
+    Memory: about chunk x BATCH_STEPS x state x (1 + parameters) floats per
+    dense solve."""
     import dataclasses
 
     import jax
@@ -281,14 +302,18 @@ def batch(sets, wear: bool, out: Path) -> list[dict]:
     from jaxrail.scenario.config import load_scenario
 
     config = "batch"
+    real = len(sets)
+    sets = list(sets) + [sets[0]] * (chunk - real)
     infos = [make_data(config, k, out) for k in sets]
     dirs = [out / config / f"set{k:03d}" for k in sets]
     cur = [load_current(d / "current.csv") for d in dirs]
     arr = [load_arrivals(d / "bdot.csv") for d in dirs]
     wr = [load_wear(d / "wear.csv") for d in dirs]
-    t_cut = 0.98 * min(a.times[-1] for a in arr)
     n = int(np.sum(cur[0].t <= t_cut))
-    sc = load_scenario(example=4, overrides=["start.x0=0", "start.theta0=0", "launcher.L_b=0.5"])
+    sc = load_scenario(
+        example=4,
+        overrides=["start.x0=0", "start.theta0=0", "launcher.L_b=0.5", f"solver.max_steps={BATCH_STEPS}"],
+    )
     first = dataclasses.replace(cur[0], t=cur[0].t[:n], current=cur[0].current[:n])
     data = fit.Measurements.from_records(first, arr[0], CURRENT_NOISE, ARRIVAL_NOISE, wr[0] if wear else None)
     problem = fit.make_problem(sc, data, current_window=10.0)
@@ -317,7 +342,7 @@ def batch(sets, wear: bool, out: Path) -> list[dict]:
         held = jnp.broadcast_to(jnp.asarray(held), (N, p))
         t0 = time.perf_counter()
         out_ = [np.asarray(v) for v in fitted(currents, arrivals, wears, held, jnp.asarray(value), jnp.asarray(phi0))]
-        log(f"  batch of {N}: {time.perf_counter() - t0:.0f} s, steps max {out_[3].max()}")
+        log(f"  chunk of {N}: {time.perf_counter() - t0:.0f} s, steps max {out_[3].max()}")
         return out_
 
     nuis = [problem.names.index(nm) for nm in ("x0", "theta0")]
@@ -344,11 +369,18 @@ def batch(sets, wear: bool, out: Path) -> list[dict]:
         _, ls, res, _ = run(held, value, np.where(np.asarray(held), phi_true, phi_hat))
         W[nm] = (2 * (ls - loss_hat), res)
     J = np.asarray(jac(currents, arrivals, wears, jnp.asarray(phi_hat)))
-    jk = problem.names.index("K_w")
     rows = []
-    for k in range(N):
+    for k in range(real):
         cov = fit.svd_covariance(J[k])
         sd = np.sqrt(np.diag(cov))
+        inside = {
+            nm: bool(
+                float(problem.lower[j]) < phi_hat[k, j] - 1.96 * sd[j]
+                and phi_hat[k, j] + 1.96 * sd[j] < float(problem.upper[j])
+            )
+            for j, nm in enumerate(problem.names)
+            if nm in ("K_w", "lambda")
+        }
         rows.append(
             {
                 "set": int(sets[k]),
@@ -358,16 +390,27 @@ def batch(sets, wear: bool, out: Path) -> list[dict]:
                 "optimum_ok": bool(res_hat[k] == 0),
                 "W": {nm: float(W[nm][0][k]) for nm in W},
                 "W_ok": {nm: bool(W[nm][1][k] == 0) for nm in W},
-                # Laplace: the 95% interval exp(+-1.96 sd) around the estimate inside K_w's prior range
-                "identified_K_w": bool(
-                    float(problem.lower[jk]) < phi_hat[k, jk] - 1.96 * sd[jk]
-                    and phi_hat[k, jk] + 1.96 * sd[jk] < float(problem.upper[jk])
-                ),
+                # Laplace: the 95% interval exp(+-1.96 sd) around the estimate inside the prior range
+                "identified": inside,
+                "identified_K_w": inside["K_w"],
                 "laplace_sd": dict(zip(problem.names, sd.tolist())),
                 "n_current": n,
+                "t_cut_s": t_cut,
             }
         )
     return rows
+
+
+def _w_at_truth(r: dict, name: str) -> float:
+    """W = 2 (profile at the truth - optimum) with the optimum the lowest loss
+    any of the data set's fits found: a held refit below the four starts'
+    minimum is what makes the CLI restart from it (restarts), and W < 0
+    would count as a hit that the restarted fit need not give. As in the CLI
+    (a profile point more than 0.05 in loss below the optimum restarts the
+    fit), a lower loss within 0.05 is the optimiser's tolerance, not a lower
+    minimum."""
+    low = min(r["W"].values())
+    return r["W"][name] - (low if low < -2 * RESTART_DROP else 0.0)
 
 
 def batch_table(rows: list[dict]) -> str:
@@ -375,8 +418,8 @@ def batch_table(rows: list[dict]) -> str:
 
     lines = [
         "| wear | parameter | sets | 68% coverage [95% CI] | 95% coverage [95% CI] | median Laplace 95% width "
-        "| K_w unidentified (Laplace) | median abs error of ln |",
-        "|" + "---|" * 8,
+        "| unidentified (Laplace) | median abs error of ln | optimum lowered by a held refit |",
+        "|" + "---|" * 9,
     ]
     for wear in (True, False):
         rs = [r for r in rows if r["wear"] == wear and r["optimum_ok"]]
@@ -384,15 +427,16 @@ def batch_table(rows: list[dict]) -> str:
             continue
         for nm in ("K_w", "lambda"):
             ok = [r for r in rs if r["W_ok"][nm]]
-            c68 = sum(r["W"][nm] <= chi2.ppf(0.68, 1) for r in ok)
-            c95 = sum(r["W"][nm] <= chi2.ppf(0.95, 1) for r in ok)
+            c68 = sum(_w_at_truth(r, nm) <= chi2.ppf(0.68, 1) for r in ok)
+            c95 = sum(_w_at_truth(r, nm) <= chi2.ppf(0.95, 1) for r in ok)
             width = np.median([math.exp(3.92 * r["laplace_sd"][nm]) for r in ok]) if ok else math.nan
-            unid = sum(not r["identified_K_w"] for r in ok)
+            unid = sum(not r.get("identified", {}).get(nm, r["identified_K_w"] if nm == "K_w" else True) for r in ok)
             err = np.median([abs(math.log(r["estimates"][nm] / r["truth"][nm])) for r in ok]) if ok else math.nan
+            lowered = sum(min(r["W"].values()) < -2 * RESTART_DROP for r in ok)
             lines.append(
                 f"| {'yes' if wear else 'no'} | {nm} | {len(ok)} | {_coverage(c68, len(ok))} "
                 f"| {_coverage(c95, len(ok))} "
-                f"| x{width:.3g} | {unid}/{len(ok) if nm == 'K_w' else '-'} | {err:.3g} |"
+                f"| x{width:.3g} | {unid}/{len(ok)} | {err:.3g} | {lowered}/{len(ok)} |"
             )
     return "\n".join(lines)
 
@@ -403,6 +447,7 @@ def main(argv=None):
     ap.add_argument("--config", choices=tuple(CONFIGS), default="short")
     ap.add_argument("--n", type=int, default=60, help="data sets 0..n-1")
     ap.add_argument("--first", type=int, default=0)
+    ap.add_argument("--chunk", type=int, default=4, help="batch: data sets per vmapped chunk (memory ~ chunk)")
     ap.add_argument("--wear", default="yes,no", help="fit with the wear file (yes), without (no), or both")
     ap.add_argument("--out", default="out/fit_calibration")
     ap.add_argument("--intervals", default=None, help="pass --intervals to jaxrail fit (default: all parameters)")
@@ -410,7 +455,7 @@ def main(argv=None):
     from jaxrail.io.files import write_text
 
     out = Path(args.out)
-    sets = range(args.first, args.n)
+    sets = list(range(args.first, args.n))
     path = out / args.config / "results.json"
     results = json.loads(path.read_text()) if path.exists() else []
     if args.stage == "data":
@@ -423,16 +468,19 @@ def main(argv=None):
     if args.stage == "batch":
         path = out / "batch" / "results.json"
         results = json.loads(path.read_text()) if path.exists() else []
-        for w in args.wear.split(","):
-            wear = w == "yes"
-            todo = [k for k in sets if (k, wear) not in {(r["set"], r["wear"]) for r in results}]
-            if not todo:
-                continue
-            t0 = time.perf_counter()
-            rows = batch(todo, wear, out)
-            log(f"batch wear {w}: {len(todo)} sets in {time.perf_counter() - t0:.0f} s")
-            results += rows
-            write_text(path, json.dumps(results, indent=1) + "\n")
+        t_cut = current_cut(out, range(max(args.n, 64)))  # one cut for every run of this config (one compilation)
+        wears = [w == "yes" for w in args.wear.split(",")]
+        for i in range(0, len(sets), args.chunk):  # both variants chunk by chunk: a partial run has both
+            for wear in wears:
+                done = {(r["set"], r["wear"]) for r in results}
+                todo = [k for k in sets[i : i + args.chunk] if (k, wear) not in done]
+                if not todo:
+                    continue
+                t0 = time.perf_counter()
+                rows = batch(todo, wear, out, t_cut, args.chunk)
+                results += rows
+                write_text(path, json.dumps(results, indent=1) + "\n")  # a killed run loses one chunk at most
+                log(f"batch wear {wear}: sets {todo} in {time.perf_counter() - t0:.0f} s")
         print(batch_table(results))
         return
     done = {(r["set"], r["wear"]) for r in results}
