@@ -114,6 +114,20 @@ def _intervals(text: str) -> list[str] | None:
     return _names(text)
 
 
+# `jaxrail fit --json`'s top-level keys (docs/fitting.md, Quick start): always these,
+# and the optional ones only with their option or condition
+JSON_KEYS = frozenset(
+    {
+        "estimates", "std_errors", "std_errors_relative", "std_errors_relative_local", "correlation",
+        "loss", "chi2", "chi2_parts", "n_data", "reduced_chi2", "priors", "nuisance", "prediction",
+        "at_prior_bound", "iterations", "converged", "result", "wall_time", "wall_times",
+        "intervals_95", "intervals_68", "identified", "interval_method", "profile", "profile_evaluations",
+        "restarts", "starts", "kr", "wear", "fitted", "n_current", "n_probes", "n_wear",
+    }
+)  # fmt: skip
+JSON_OPTIONAL_KEYS = frozenset({"scan", "k_r_held", "posterior", "refits"})  # K_w scan, k_r held, --posterior, --refits
+
+
 def register(sub) -> None:
     p = sub.add_parser(
         "fit",

@@ -95,7 +95,8 @@ def test_profile_intervals_hold_the_truth_at_their_level():
         W = 2 * (np.asarray(loss_t) - np.asarray(loss_hat))
         good = (np.asarray(res) == ok) & (np.asarray(res_t) == ok)
         n = int(good.sum())
-        counts[name] = {lv: int(np.sum(W[good] <= chi2.ppf(lv, 1))) for lv in (0.68, 0.95)}
+        counts[name] = {lv: int(np.sum(W[good] <= chi2.ppf(lv, 1))) for lv in (0.68, 0.95)} | {"n": n}
         # a binomial bound that fails with probability < 0.2% per check for calibrated intervals
         assert counts[name][0.95] >= binom.ppf(0.001, n, 0.95), (name, n, counts)
         assert binom.ppf(0.001, n, 0.68) <= counts[name][0.68] <= binom.ppf(0.999, n, 0.68), (name, n, counts)
+    print(f"calibration counts (pytest -s), per parameter of its converged replicates: {counts}")

@@ -212,6 +212,9 @@ def test_cli_fit_json_intervals_and_plot(cli_fit, wear_files):
     rc, out, plot = cli_fit
     assert rc == 0
     result = json.loads(out)  # exactly one JSON object on stdout
+    from jaxrail.cli.fit import JSON_KEYS, JSON_OPTIONAL_KEYS
+
+    assert JSON_KEYS <= set(result) <= JSON_KEYS | JSON_OPTIONAL_KEYS, set(result) ^ JSON_KEYS  # the documented keys
     names = {"K_w", "lambda", "x0"}
     assert set(result["estimates"]) == names | {"theta0"}
     assert set(result["intervals_95"]) == names == set(result["identified"]) == set(result["intervals_68"])
