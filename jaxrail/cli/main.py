@@ -21,7 +21,7 @@ import argparse
 import os
 import sys
 
-from jaxrail.cli import basin, config, ensemble, examples, fit, sensitivity, simulate, synth, taper
+from jaxrail.cli import basin, config, design, ensemble, examples, fit, sensitivity, simulate, synth, taper
 from jaxrail.cli._common import (
     EXIT_BAD_INPUT,
     EXIT_INTERNAL,
@@ -42,6 +42,7 @@ COMMANDS = {
     "synth": synth,
     "sensitivity": sensitivity,
     "taper": taper,
+    "design": design,
 }
 
 MAX_MESSAGE = 2000  # characters of an error line, whatever the error says
