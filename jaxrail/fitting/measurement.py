@@ -28,6 +28,7 @@ from jaxrail.physics.params import Params, Start
 from jaxrail.physics.state import index
 from jaxrail.solve.launch import solve_launch
 from jaxrail.solve.results import result_code
+from jaxrail.solve.step_control import step_controller
 
 N_BRACKET = 1024  # grid intervals over the launch that bracket each arrival
 
@@ -113,6 +114,8 @@ def predict(
         t_max=t_max,
         max_steps=max_steps,
         adjoint=adjoint,
+        # derivatives of the fit: no steps ending at contact switches (they bias them, step_control)
+        controller=step_controller(rtol, atol, params, contact_steps=False),
         split_at_breakaway=True,
     )
     exit_time, z1 = sol.ts[-1], sol.ys[-1]

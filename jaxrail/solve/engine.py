@@ -159,11 +159,11 @@ def _rms_norm(x):
     return jnp.sqrt(total / x.shape[0])
 
 
-def _controller(rtol, atol, params: Params, switch_times=None):
+def _controller(rtol, atol, params: Params, switch_times=None, contact_steps=True):
     """`simulate.step_controller` with an error norm of fixed summation order
     (switch_times: `step_control.switch_times` of the step, computed for all
     lanes at once)."""
-    return step_controller(rtol, atol, params, norm=_rms_norm, switch_times=switch_times)
+    return step_controller(rtol, atol, params, norm=_rms_norm, switch_times=switch_times, contact_steps=contact_steps)
 
 
 class Lane(eqx.Module):
@@ -243,7 +243,7 @@ def _adapt(tprev, tnext, z0, z1, y_error, params, controller_state, times, *, rt
     """One lane's step-size decision, as diffeqsolve's loop makes it (times:
     the step's `step_control.switch_times`)."""
     y_error = jnp.where(jnp.isnan(y_error), jnp.inf, y_error)
-    controller = _controller(rtol, atol, params, times)
+    controller = _controller(rtol, atol, params, times, contact_steps=times is not None)
     keep, tprev1, tnext1, made_jump, controller_state, result = controller.adapt_step_size(
         tprev, tnext, z0, z1, params, y_error, order, controller_state
     )
@@ -428,6 +428,7 @@ def _solve(
     lanes: int,
     thresholds: gouging.Thresholds,
     fused: bool,
+    contact_steps: bool = True,
 ) -> BatchResult:
     """The engine's loop over a batch (traced inside `run_batch`)."""
     n = jax.tree_util.tree_leaves(starts)[0].shape[0]
@@ -490,7 +491,7 @@ def _solve(
             lane.made_jump,
         )
         # the predicted contact switches (M4, M5) from either end of the step, for the controller
-        times = switch_times(lane.tprev, lane.tnext, lane.z, z1, params_)
+        times = switch_times(lane.tprev, lane.tnext, lane.z, z1, params_) if contact_steps else None
         keep, tprev, tnext, made_jump, controller_state, ok, crossed = adapt(
             lane.tprev, lane.tnext, lane.z, z1, y_error, params_, lane.controller_state, times
         )
@@ -697,6 +698,7 @@ def run_batch(
     thresholds: gouging.Thresholds | None = None,
     devices: int | None = None,
     fused: bool | None = None,
+    contact_steps: bool = True,
 ) -> BatchResult:
     """Per-launch results of a batch of launches (leading axis n on every leaf).
 
@@ -712,7 +714,8 @@ def run_batch(
     docs/performance.md), else XLA's evaluation; the two agree to
     round-off, so a launch's results agree within solver error; None (the
     default): the kernels on JAX's CPU backend only (`kernels_by_default`),
-    XLA's evaluation on a GPU. Returns a
+    XLA's evaluation on a GPU; contact_steps: `step_control.step_controller`'s
+    (False for solves that are differentiated). Returns a
     BatchResult. A launch that fails is flagged by its summary.result (a
     `ResultCode`) and does not affect the others; no result depends on
     lanes, devices or how a study is cut into batches.
@@ -730,11 +733,14 @@ def run_batch(
         thresholds=thresholds,
         devices=devices,
         fused=fused,
+        contact_steps=contact_steps,
     )
 
 
 @eqx.filter_jit
-def _run_batch(params, starts, *, solver, rtol, atol, t_max, max_steps, lanes, thresholds, devices, fused: bool):
+def _run_batch(
+    params, starts, *, solver, rtol, atol, t_max, max_steps, lanes, thresholds, devices, fused, contact_steps
+):
     """`run_batch` with `fused` resolved (traced and compiled once per shape and options)."""
     n = jax.tree_util.tree_leaves(starts)[0].shape[0]
     thresholds = gouging.Thresholds() if thresholds is None else thresholds
@@ -749,6 +755,7 @@ def _run_batch(params, starts, *, solver, rtol, atol, t_max, max_steps, lanes, t
         lanes=lanes,
         thresholds=thresholds,
         fused=fused,
+        contact_steps=contact_steps,
     )
     if d == 1:
         return solve(params, starts)

@@ -247,7 +247,7 @@ class HoldAfterRejection(_Wrapper):
 PCOEFF, ICOEFF = 0.2, 0.65
 
 
-def step_controller(rtol, atol, params: Params, norm=None, switch_times=None) -> HoldAfterRejection:
+def step_controller(rtol, atol, params: Params, norm=None, switch_times=None, contact_steps=True) -> HoldAfterRejection:
     """The adaptive step-size control of every launch: diffrax's PID
     controller with Hairer's PI coefficients (`PCOEFF`, `ICOEFF`), the
     trigger times as jump times (M2) and the step bounded across a hump (M8,
@@ -259,7 +259,13 @@ def step_controller(rtol, atol, params: Params, norm=None, switch_times=None) ->
     max |x| this takes 0.5-0.7 of the steps of the previous control (the PI
     coefficients, the hold and a crowbar margin of 1e-3), which itself took
     18-20% fewer than diffrax's default I controller at the same rtol
-    (`python -m benchmarks.bench_step_control`, docs/performance.md)."""
+    (`python -m benchmarks.bench_step_control`, docs/performance.md).
+
+    contact_steps False leaves `ContactSteps` out, for solves that are
+    differentiated: steps that end just past each contact switch bias the
+    forward-mode derivatives (3e-4 of d v_muzzle / d taper shape through
+    diffeqsolve, 9e-4 through the engine, against 7e-5 and 1e-4 without,
+    central differences stable to 3e-5), although the values are better."""
     extra = {} if norm is None else {"norm": norm}
     pid = diffrax.PIDController(
         rtol=rtol,
@@ -270,4 +276,5 @@ def step_controller(rtol, atol, params: Params, norm=None, switch_times=None) ->
         dtmax=max_step(params),
         **extra,
     )
-    return HoldAfterRejection(ContactSteps(CrowbarSteps(pid), times=switch_times))
+    inner = CrowbarSteps(pid)
+    return HoldAfterRejection(ContactSteps(inner, times=switch_times) if contact_steps else inner)

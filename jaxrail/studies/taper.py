@@ -111,7 +111,8 @@ class TaperProblem:
         from jaxrail.studies.ensemble import _engine_options
 
         opts = _engine_options(self.spec)
-        opts.update(solver=diffrax.Tsit5(scan_kind="lax"), fused=False, devices=1)
+        # contact_steps off: steps ending just past each contact switch bias the derivatives (step_control)
+        opts.update(solver=diffrax.Tsit5(scan_kind="lax"), fused=False, devices=1, contact_steps=False)
         opts["lanes"] = min(opts["lanes"], max(8, -(-self.n // 8) * 8))
         return opts
 
