@@ -24,7 +24,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
-import zlib
 
 import jax
 import jax.numpy as jnp
@@ -32,6 +31,7 @@ import numpy as np
 import scipy.special
 
 from jaxrail.errors import ConfigError, excerpt
+from jaxrail.physics.roughness import _bits, _stream_id  # the per-launch counter streams, one definition
 from jaxrail.scenario.config import CROSS_KEYS, SCHEMA, Scenario, _split_suffix, cross_check, merge
 
 KINDS = {"normal": ("mean", "std"), "uniform": ("low", "high"), "lognormal": ("median", "sigma"), "fixed": ("value",)}
@@ -163,19 +163,6 @@ def resolve_distributions(vary=(), default_starts: bool = True) -> tuple[Distrib
     out = {d.name: d for d in map(parse_distribution, DEFAULT_START_SPECS)} if default_starts else {}
     out.update(declared)
     return tuple(out[name] for name in sorted(out))
-
-
-def _stream_id(name: str) -> int:
-    return zlib.crc32(name.encode()) & 0x7FFFFFFF
-
-
-@jax.jit
-def _bits(seed_key, indices, stream_ids):
-    def one(j):
-        k = jax.random.fold_in(seed_key, j)
-        return jax.vmap(lambda s: jax.random.bits(jax.random.fold_in(k, s), (), jnp.uint64))(stream_ids)
-
-    return jax.vmap(one)(indices)
 
 
 def uniform_variates(seed: int, indices, names) -> np.ndarray:
