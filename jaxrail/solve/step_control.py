@@ -127,7 +127,8 @@ def switch_functions(z, params: Params):
         x, sin_theta, arm.eta_f, arm.eta_r, g_front, g_rear, W_1, W_2, Delta_f, Delta_r
     )
     pre = jnp.stack([c.k_f * d1, c.k_f * d2, c.k_r * d3 + N_P, c.k_r * d4 + N_P])
-    N_total = jnp.sum(jnp.maximum(pre, 0.0))
+    N = jnp.maximum(pre, 0.0)
+    N_total = (N[0] + N[1]) + (N[2] + N[3])  # in mirror-symmetric order, as the vector field sums it (M10)
     at_rest = (y <= 0.0) & (v_y <= 0.0)
     margin = propulsion.propulsion_force(i, lau.L_prime) - params.friction.mu_s * N_total
     return jnp.concatenate([pre, jnp.where(at_rest, margin, 1.0)[None]])
