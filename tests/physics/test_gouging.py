@@ -146,7 +146,10 @@ def test_mirrored_launch_gives_the_mirrored_onset(hump_runs):
 def dense_reference_onset(p, start, thresholds):
     """The M11 onset on a 0.01 us grid of the dense solution of diffeqsolve
     with the engine's step-size controller, and that solve's accepted step
-    times."""
+    times: the last grid time before the onset (the onset lies in the grid
+    interval after it: a step that ends just past a contact's closing, as
+    `ContactSteps` makes them, can end inside that interval), its side, the
+    step times."""
 
     def solve(p, s):  # the engine's own controller: the same steps as the engine
         return solve_launch(
@@ -179,21 +182,21 @@ def dense_reference_onset(p, start, thresholds):
         zs[:, index(K, "v_y")], jnp.asarray(gaps), jnp.asarray(v_close)
     )
     first = int(np.argmax(np.asarray(holds)))
-    assert bool(holds[first]), "no onset on the dense grid"
-    return grid[first], int(side[first]), ts
+    assert bool(holds[first]) and first > 0, "no onset on the dense grid"
+    return grid[first - 1], int(side[first]), ts
 
 
 def test_onset_at_solver_resolution(hump_runs):
-    """The engine's onset is the first accepted step at or after the onset on
-    a 0.01 us grid of the dense solution (steps are ~1.5 us there), on the
+    """The engine's onset is the first or second accepted step after the last
+    time before the onset on a 0.01 us grid of the dense solution (steps are ~1.5 us there), on the
     same side; the launch itself took exactly the reference solve's steps.
     With the compiled kernels the steps part at round-off: the onset is on
     the same side within the same two steps' time."""
     p, starts, res, xla = hump_runs
     start = jax.tree_util.tree_map(lambda x: x[0], starts)
     thresholds = gouging.Thresholds()
-    t_dense, side_dense, ts = dense_reference_onset(p, start, thresholds)
-    after = ts[ts >= t_dense]
+    t_before, side_dense, ts = dense_reference_onset(p, start, thresholds)
+    after = ts[ts > t_before]
     t_engine = float(xla.gouging.time[0])
     assert int(xla.gouging.side[0]) == side_dense
     assert t_engine in (after[0], after[1])
