@@ -45,6 +45,7 @@ import numpy as np
 from jaxrail.physics.params import Params, Start
 from jaxrail.physics.state import index
 from jaxrail.solve.launch import solve_launch
+from jaxrail.solve.step_control import step_controller
 
 LATERAL = ("x", "v_x", "theta", "omega")
 
@@ -156,15 +157,17 @@ def time_grid(params: Params, start: Start, n: int = 100, *, fraction: float = 0
 def _lateral_solution(params, start, ts, rtol, atol, max_steps):
     idx = _lateral_indices(params)
 
+    # contact_steps off: a differentiated solve (step_control.step_controller)
+    controller = step_controller(rtol, atol, params, contact_steps=False)
+
     def flow(l0):
         sol = solve_launch(
             params,
             _with_lateral(start, l0),
             saveat=diffrax.SaveAt(ts=ts),
-            rtol=rtol,
-            atol=atol,
             max_steps=max_steps,
             adjoint=diffrax.ForwardMode(),
+            controller=controller,
         )
         return sol.ys[:, idx]
 
