@@ -163,7 +163,9 @@ class Problem(eqx.Module):
     one are the nuisance parameters (`nuisance`). lower / upper [phi]: the
     range of a uniform prior in phi (log-uniform in the value for a log
     parameter), +-inf where none; a parameter with neither has a flat,
-    improper prior.
+    improper prior. ranges: each parameter's uniform-prior range [SI] as
+    given, (low, high), or None (what `prior` reports: the phi bounds are
+    exact for the fit, the values they map back to are not, to round-off).
     """
 
     params: Params
@@ -175,6 +177,7 @@ class Problem(eqx.Module):
     lower: Float[Array, " p"]
     upper: Float[Array, " p"]
     refs: tuple[ParamRef, ...] = eqx.field(static=True)
+    ranges: tuple[tuple[float, float] | None, ...] = eqx.field(static=True)
     rtol: float = eqx.field(static=True, default=FIT_RTOL)
     atol: float = eqx.field(static=True, default=FIT_ATOL)
     t_max: float = eqx.field(static=True, default=10e-3)
@@ -196,7 +199,6 @@ class Problem(eqx.Module):
         {"kind": "log_uniform" | "uniform", "low", "high"} for a bounded one,
         {"kind": "flat"} where none (improper)."""
         out = {}
-        lo, hi = self.values(self.lower), self.values(self.upper)
         for j, r in enumerate(self.refs):
             w = float(self.prior_weight[j])
             if w > 0:
@@ -205,9 +207,9 @@ class Problem(eqx.Module):
                     out[r.name] = {"kind": "log_normal", "median": centre, "sigma_log": 1.0 / w}
                 else:
                     out[r.name] = {"kind": "normal", "centre": centre, "sigma": r.scale / w}
-            elif np.isfinite(float(self.lower[j])) and np.isfinite(float(self.upper[j])):
+            elif self.ranges[j] is not None:
                 kind = "log_uniform" if r.log else "uniform"
-                out[r.name] = {"kind": kind, "low": float(lo[j]), "high": float(hi[j])}
+                out[r.name] = {"kind": kind, "low": self.ranges[j][0], "high": self.ranges[j][1]}
             else:
                 out[r.name] = {"kind": "flat"}
         return out
@@ -247,6 +249,7 @@ class Problem(eqx.Module):
             lower=self.lower[keep],
             upper=self.upper[keep],
             refs=tuple(self.refs[i] for i in range(len(self.refs)) if i != j),
+            ranges=tuple(self.ranges[i] for i in range(len(self.refs)) if i != j),
         )
 
     def log_prior(self, phi) -> Array:
@@ -389,6 +392,7 @@ def make_problem(
         if name not in known and name not in DEFAULT_PRIORS:
             raise FitError(f"a prior is given for {name!r}, which is not fitted")
     lower, upper = np.full(len(refs), -np.inf), np.full(len(refs), np.inf)
+    ranges: list[tuple[float, float] | None] = [None] * len(refs)
     for j, r in enumerate(refs):
         b = bounds.get(r.qualified, bounds.get(r.name))
         if b is None or weight[j] > 0:
@@ -402,6 +406,7 @@ def make_problem(
         )
         if not lower[j] <= 0.0 <= upper[j]:
             raise FitError(f"the scenario's {r.name} = {ref:g} lies outside its prior range [{lo:g}, {hi:g}]")
+        ranges[j] = (lo, hi)
     solver = scenario.config["solver"]
     return Problem(
         params=p,
@@ -413,6 +418,7 @@ def make_problem(
         lower=jnp.asarray(lower),
         upper=jnp.asarray(upper),
         refs=tuple(refs),
+        ranges=tuple(ranges),
         rtol=rtol,
         atol=atol,
         t_max=float(solver["t_max"]),
