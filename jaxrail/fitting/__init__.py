@@ -16,6 +16,7 @@ from jaxrail.fitting.intervals import profile_intervals as profile_intervals
 from jaxrail.fitting.least_squares import DEFAULT_SCAN as DEFAULT_SCAN
 from jaxrail.fitting.least_squares import FitResult as FitResult
 from jaxrail.fitting.least_squares import fit as fit
+from jaxrail.fitting.least_squares import gauss_newton_stationary as gauss_newton_stationary
 from jaxrail.fitting.least_squares import held_fit as held_fit
 from jaxrail.fitting.least_squares import standard_error_summary as standard_error_summary
 from jaxrail.fitting.measurement import WEAR_CORNERS as WEAR_CORNERS

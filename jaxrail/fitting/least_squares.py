@@ -29,7 +29,7 @@ import numpy as np
 import optimistix as optx
 
 from jaxrail.fitting.measurement import Prediction
-from jaxrail.fitting.problem import Problem, predict_jit, residuals
+from jaxrail.fitting.problem import Problem, jacobian, predict_jit, residuals, residuals_jit
 from jaxrail.fitting.uncertainty import laplace
 from jaxrail.solve.results import ResultCode
 
@@ -93,8 +93,10 @@ def _solver(rtol: float, atol: float):
 def held_fit(problem: Problem, phi0, held: dict, *, max_steps: int = 60, rtol: float = LM_TOL, atol: float = LM_TOL):
     """The fit of the other parameters with those of `held` ({name: phi})
     held: (phi, loss, converged, steps, reason); reason "converged",
-    "max_steps" (optimistix's nonlinear_max_steps_reached) or "failed". The
-    compiled solve is the fit's own."""
+    "max_steps" (optimistix's nonlinear_max_steps_reached) or "failed"; a
+    solve out of steps whose end passes the termination test for the
+    Gauss-Newton step from it (`gauss_newton_stationary`) counts as
+    converged. The compiled solve is the fit's own."""
     mask = np.zeros(len(problem.refs), dtype=bool)
     value = np.zeros(len(problem.refs))
     for name, v in held.items():
@@ -110,7 +112,34 @@ def held_fit(problem: Problem, phi0, held: dict, *, max_steps: int = 60, rtol: f
     )
     ok = bool(result == optx.RESULTS.successful)
     reason = "converged" if ok else "max_steps" if result == optx.RESULTS.nonlinear_max_steps_reached else "failed"
+    if reason == "max_steps" and gauss_newton_stationary(problem, phi, mask, rtol, atol):
+        ok, reason = True, "converged"
     return np.asarray(phi), float(loss), ok, int(steps), reason
+
+
+def gauss_newton_stationary(problem: Problem, phi, held=None, rtol: float = LM_TOL, atol: float = LM_TOL) -> bool:
+    """Whether phi passes optimistix's Cauchy termination test for the
+    Gauss-Newton step from it, delta = -pinv(J) r (J: the forward-mode
+    Jacobian of the whitened residuals r, the `held` columns zero):
+    |delta_i| < atol + rtol |phi_i| and the decrease of the loss it predicts,
+    |J delta|^2 / 2, < atol + rtol * loss.
+
+    optimistix's Levenberg-Marquardt tests termination only after an accepted
+    step; at a minimum whose loss sits at the round-off of the solves, every
+    proposed step can be rejected until max_steps, and a fit standing at its
+    minimum would be reported as not converged (docs/fitting.md)."""
+    phi = jnp.asarray(phi, dtype=jnp.float64)
+    r = np.asarray(residuals_jit(phi, problem))
+    J = np.array(jacobian(phi, problem))
+    if held is not None:
+        J[:, np.asarray(held, dtype=bool)] = 0.0
+    if not (np.all(np.isfinite(r)) and np.all(np.isfinite(J))):
+        return False
+    delta = -np.linalg.pinv(J, rcond=1e-12) @ r
+    loss = 0.5 * float(r @ r)
+    small_step = np.all(np.abs(delta) < atol + rtol * np.abs(np.asarray(phi)))
+    small_decrease = 0.5 * float(np.sum((J @ delta) ** 2)) < atol + rtol * loss
+    return bool(small_step and small_decrease)
 
 
 @dataclasses.dataclass
@@ -213,9 +242,10 @@ def fit(
     per lean side and sign of the tilt (M10 behaviour 2: mirrored starts give
     mirrored motion, which only the wear tells apart), and a fit from one
     start stays in its own (docs/fitting.md).
-    Converged means optimistix's termination test passed (not
-    `nonlinear_max_steps_reached`) and the model launch at the estimate
-    reaches the muzzle.
+    Converged means optimistix's termination test passed (or, out of
+    steps, passes for the Gauss-Newton step from the end:
+    `gauss_newton_stationary`) and the model launch at the estimate reaches
+    the muzzle.
     """
     import tqdm
 

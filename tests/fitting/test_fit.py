@@ -172,6 +172,12 @@ def test_noise_free_data_give_back_the_truth(files):
     for n, t in (("K_w", 0.075), ("lambda", 0.008)):
         assert abs(np.log(r.estimates[n] / t)) < 0.02 * r.std_errors_log[n], (n, r.estimates[n])
     assert r.estimates["x0"] == pytest.approx(1e-4, abs=0.02 * r.std_errors["x0"])
+    # the termination test a fit out of steps is given holds at the minimum, not at the scenario's values
+    # (K_w x1/1.5, lambda x1.25 off the truth), nor there with K_w held
+    assert fit.gauss_newton_stationary(problem, r.phi)
+    assert not fit.gauss_newton_stationary(problem, np.zeros_like(r.phi))
+    held = np.array([n == "K_w" for n in problem.names])
+    assert not fit.gauss_newton_stationary(problem, np.zeros_like(r.phi), held)
 
 
 def _run_cli(args):
