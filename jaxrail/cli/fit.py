@@ -187,7 +187,16 @@ def register(sub) -> None:
     p.add_argument("--atol", type=positive_float, default=1e-9, metavar="A", help="solver atol of the fit (1e-9)")
     p.add_argument("--posterior", type=nonneg_int, default=0, metavar="N", help="NUTS: N draws per chain (0: none)")
     p.add_argument("--chains", type=positive_int, default=4, metavar="C", help="NUTS chains (4)")
-    p.add_argument("--warmup", type=nonneg_int, default=None, metavar="W", help="NUTS step-size warm-up draws (N/2)")
+    p.add_argument(
+        "--warmup", type=nonneg_int, default=None, metavar="W", help="NUTS step-size warm-up draws (N/2, at least 10)"
+    )
+    p.add_argument(
+        "--max-tree-depth",
+        type=positive_int,
+        default=None,
+        metavar="D",
+        help="NUTS: at most 2^D - 1 leapfrog steps (gradients) per draw (8: 255)",
+    )
     p.add_argument("--seed", type=int, default=0, metavar="S", help="NUTS random seed (0)")
     p.add_argument("--posterior-out", metavar="FILE.nc", help="write the NUTS draws (arviz InferenceData, netCDF)")
     p.add_argument("--refits", type=nonneg_int, default=0, metavar="N", help="check the errors by N resampled refits")
@@ -274,7 +283,7 @@ def run(args) -> int:
         n_wear=int(problem.data.wear.shape[0]),
     )
     if args.posterior:
-        from jaxrail.fitting.posterior import sample
+        from jaxrail.fitting.posterior import MAX_DOUBLINGS, sample
 
         _stage(progress, f"sampling: NUTS, {args.chains} chains x {args.posterior} draws")
         t1 = time.perf_counter()
@@ -285,6 +294,7 @@ def run(args) -> int:
             chains=args.chains,
             warmup=args.warmup,
             seed=args.seed,
+            max_doublings=args.max_tree_depth or MAX_DOUBLINGS,
             progress=progress,
         )
         walls["posterior"] = time.perf_counter() - t1

@@ -1,6 +1,7 @@
 """NUTS through the simulation (jaxrail.fitting.posterior, `jaxrail fit
 --posterior`): the sampler wrapper against distributions with known moments,
-the bounded-parameter transform, and the CLI's JSON, netCDF and corner plot."""
+the bounded-parameter transform, the netCDF and corner plot it writes, and
+(slow) the CLI's JSON through the simulation."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import pytest
 from jaxrail.fitting import posterior
 
 
-def test_nuts_recovers_a_correlated_gaussian():
+def test_nuts_recovers_a_correlated_gaussian(tmp_path):
     cov = np.array([[1.0, 0.9, 0.0], [0.9, 1.0, -0.3], [0.0, -0.3, 0.5]])
     prec = jnp.asarray(np.linalg.inv(cov))
     mean = np.array([1.0, -2.0, 0.5])
@@ -42,6 +43,14 @@ def test_nuts_recovers_a_correlated_gaussian():
     assert all(s["rhat"][n] < 1.05 for n in "abc") and all(s["ess_bulk"][n] > 200 for n in "abc"), s
     lo, hi = s["intervals_95"]["a"]
     assert lo == pytest.approx(mean[0] - 1.96, abs=0.3) and hi == pytest.approx(mean[0] + 1.96, abs=0.3)
+    # what --posterior-out and --plot write: the draws round-trip through netCDF; a corner plot
+    post.to_netcdf(tmp_path / "post.nc")
+    idata = posterior._arviz().from_netcdf(str(tmp_path / "post.nc"))
+    np.testing.assert_array_equal(idata.posterior["b"].values, z.reshape(4, 400, 3)[..., 1])
+    from jaxrail.fitting.plots import plot_corner
+
+    plot_corner(post, tmp_path / "corner.png", truths=dict(zip("abc", mean)))
+    assert (tmp_path / "corner.png").stat().st_size > 10_000
 
 
 def test_bounded_transform_gives_the_uniform_prior():
@@ -56,6 +65,7 @@ def test_bounded_transform_gives_the_uniform_prior():
     assert abs(phi.mean() - 1.0) < 0.15 and abs(phi.var() / (16 / 12) - 1) < 0.15
 
 
+@pytest.mark.slow  # ~10 min on one core, most of it compiling NUTS's reverse-mode gradients through the solve
 def test_cli_posterior_json_netcdf_and_corner(wear_files, tmp_path):
     import contextlib
     import io
@@ -67,7 +77,20 @@ def test_cli_posterior_json_netcdf_and_corner(wear_files, tmp_path):
     nc, plot = tmp_path / "post.nc", tmp_path / "fit.png"
     args = ["fit", "--example", "4", "--current", str(f / "current.csv"), "--bdot", str(f / "bdot.csv")]
     args += ["--wear", str(f / "wear.csv"), "--set", "launcher.L_b=0.5", "--json", "--intervals", "none"]
-    args += ["--posterior", "30", "--chains", "2", "--posterior-out", str(nc), "--plot", str(plot)]
+    args += [
+        "--posterior",
+        "4",
+        "--warmup",
+        "2",
+        "--max-tree-depth",
+        "2",
+        "--chains",
+        "2",
+        "--posterior-out",
+        str(nc),
+        "--plot",
+        str(plot),
+    ]
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
         rc = cli.main(args)
@@ -75,12 +98,13 @@ def test_cli_posterior_json_netcdf_and_corner(wear_files, tmp_path):
     assert rc == 0
     post = result["posterior"]
     names = {"K_w", "lambda", "x0", "theta0"}
-    assert post["draws"] == 30 and post["chains"] == 2 and isinstance(post["divergences"], int)
+    assert 1 <= post["mean_leapfrog_steps"] <= 3  # --max-tree-depth 2: at most 2^2 - 1 per draw
+    assert post["draws"] == 4 and post["chains"] == 2 and isinstance(post["divergences"], int)
     for key in ("rhat", "ess_bulk", "ess_tail", "intervals_95"):
         assert set(post[key]) == names
     for n in names:
         lo, hi = post["intervals_95"][n]
         assert lo < hi
     idata = _arviz().from_netcdf(str(nc))
-    assert idata.posterior["K_w"].shape == (2, 30)
+    assert idata.posterior["K_w"].shape == (2, 4)
     assert (tmp_path / "fit_corner.png").stat().st_size > 10_000
