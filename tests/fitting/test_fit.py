@@ -295,7 +295,7 @@ def test_cli_k_r_known_by_default_and_prior_around_the_scenario(wear_files):
 
     f = wear_files
     base = ["fit", "--example", "4", "--current", str(f / "current.csv"), "--bdot", str(f / "bdot.csv")]
-    base += ["--set", SHORT[0], "--json", "--max-steps", "2", "--intervals", "none"]
+    base += ["--set", SHORT[0], "--json", "--max-steps", "2", "--intervals", "none", "--scan", "0"]
     held = json.loads(_run_cli(base + ["--set", "contact.k_r=1e6"])[1])
     assert held["kr"] == "known" and held["k_r_held"] == 1e6 and "k_r" not in held["estimates"]
     prior = json.loads(_run_cli(base + ["--kr", "prior"])[1])

@@ -154,7 +154,15 @@ def test_mirrored_profiles_and_start_give_the_mirrored_launch(coherence):
     assert float(a.summary.muzzle_velocity) == float(b.summary.muzzle_velocity)
 
 
-@pytest.mark.parametrize("extra", [[], ['roughness.psd="gaussian"', "roughness.coherence=0.3", 'hump.rails="right"']])
+@pytest.mark.parametrize(
+    "extra",
+    [
+        # slow: each case compiles a kernel (minutes); the default spectrum's differs from the case below
+        # in one expression of the spectral shape, and the rough ensembles of the default suite run it
+        pytest.param([], marks=pytest.mark.slow),
+        ['roughness.psd="gaussian"', "roughness.coherence=0.3", 'hump.rails="right"'],
+    ],
+)
 def test_rough_vector_field_kernel_matches_xla(extra):
     scenario = load_scenario(example=11, overrides=[*ROUGH, *extra])
     lanes = 40
