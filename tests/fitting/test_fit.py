@@ -288,6 +288,7 @@ def test_cli_fit_not_converged_exits_1_with_its_json(wear_files, capsys):
     assert "not converged" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # two CLI fits, each compiling its own programs: 504 s under pytest -n 2 (174 s alone)
 def test_cli_k_r_known_by_default_and_prior_around_the_scenario(wear_files):
     """k_r (M4) is held at the scenario's value unless --kr prior, whose
     log-normal prior has the scenario's k_r as median (docs/model.md M9)."""
