@@ -66,6 +66,7 @@ def test_design_bad_input_is_one_line(capsys):
     assert "wear.enabled = false" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # a second compile of the forward-mode Jacobian through the launch: 78 s of a 2-worker run
 def test_design_local_jacobian():
     """--jacobian local (forward-mode autodiff at the point, through
     diffrax.ForwardMode): the same keys and the same invariant (the wear

@@ -154,14 +154,12 @@ def test_loss_gradient_matches_finite_differences():
 # --------------------------------------------------------------------------
 
 
-def test_noise_free_data_give_back_the_truth(files):
-    """The same launch without noise (same sample times as the noisy files, so
-    the compiled fit is shared): the default fit (start as nuisance) recovers
-    K_w and lambda to a small fraction of their standard errors."""
+def test_noise_free_data_give_back_the_truth():
+    """The launch of the perturbed truth without noise: the default fit (start
+    as nuisance) recovers K_w and lambda to a small fraction of their standard
+    errors, and its loss is half chi^2 plus the start's Gaussian priors."""
     truth = load_scenario(example=4, overrides=SHORT + TRUTH)
     s = synth.synthesize(truth, current_noise=0.0, arrival_noise=0.0, n_probes=6, seed=3)
-    noisy = load_current(files / "current.csv")
-    np.testing.assert_allclose(s.current.t, noisy.t, rtol=1e-11)  # same shapes: one compiled fit
     # k_r known: the data's k_r is the scenario's (a k_r prior would pull it, and K_w, off the noise-free truth)
     problem = fit.make_problem(
         load_scenario(example=4, overrides=SHORT), measurements(s.current, s.arrivals), k_r="known"
@@ -172,6 +170,12 @@ def test_noise_free_data_give_back_the_truth(files):
     for n, t in (("K_w", 0.075), ("lambda", 0.008)):
         assert abs(np.log(r.estimates[n] / t)) < 0.02 * r.std_errors_log[n], (n, r.estimates[n])
     assert r.estimates["x0"] == pytest.approx(1e-4, abs=0.02 * r.std_errors["x0"])
+    # the loss: half chi^2 plus the start's Gaussian priors (weight 1/sigma), as the JSON reports them;
+    # the log-uniform priors of K_w and lambda are flat in the fitted log
+    d = r.to_dict()
+    assert set(d["nuisance"]) == {"x0", "theta0"} and d["priors"]["x0"]["kind"] == "normal"
+    prior = sum(((v["estimate"] - v["prior"]["centre"]) / v["prior"]["sigma"]) ** 2 for v in d["nuisance"].values())
+    assert d["loss"] == pytest.approx(0.5 * d["chi2"] + 0.5 * prior, rel=1e-12)
     # the termination test a fit out of steps is given holds at the minimum, not at the scenario's values
     # (K_w x1/1.5, lambda x1.25 off the truth), nor there with K_w held
     assert fit.gauss_newton_stationary(problem, r.phi)
@@ -192,13 +196,23 @@ def _run_cli(args):
 
 @pytest.fixture(scope="module")
 def cli_fit(wear_files, tmp_path_factory):
-    """`jaxrail fit --wear --json --plot` on the synthetic files: (exit code, stdout, plot path)."""
+    """`jaxrail fit --wear --starts known --intervals K_w --json --plot` on the
+    synthetic files: (exit code, stdout, plot path). Cheaper than the
+    default: with the start a nuisance the fit runs from four starts, and
+    each profile point refits three parameters; on this short barrel the
+    profiles are rough (contacts open and close), and the default's took
+    12 min (the fit with the start as nuisance: test_noise_free_data_give_back_the_truth;
+    the intervals' coverage, both parameters: the calibration test)."""
     plot = tmp_path_factory.mktemp("fit") / "fit.png"
-    f = wear_files
-    args = ["fit", "--example", "4", "--current", str(f / "current.csv"), "--bdot", str(f / "bdot.csv")]
-    args += ["--wear", str(f / "wear.csv"), "--set", SHORT[0], "--json", "--plot", str(plot)]
-    rc, out = _run_cli(args + ["--intervals", "K_w,lambda,x0"])  # theta0's as x0's (the default: all), at less cost
+    args = _fit_args(wear_files) + ["--wear", str(wear_files / "wear.csv"), "--plot", str(plot), "--intervals", "K_w"]
+    rc, out = _run_cli(args)
     return rc, out, plot
+
+
+def _fit_args(files):
+    """`jaxrail fit --json` on the synthetic files, the start known."""
+    args = ["fit", "--example", "4", "--current", str(files / "current.csv"), "--bdot", str(files / "bdot.csv")]
+    return args + ["--set", SHORT[0], "--json", "--starts", "known"]
 
 
 def test_synth_writes_wear_and_a_probe_at_the_muzzle(wear_files):
@@ -221,14 +235,13 @@ def test_cli_fit_json_intervals_and_plot(cli_fit, wear_files):
     from jaxrail.cli.fit import JSON_KEYS, JSON_OPTIONAL_KEYS
 
     assert JSON_KEYS <= set(result) <= JSON_KEYS | JSON_OPTIONAL_KEYS, set(result) ^ JSON_KEYS  # the documented keys
-    names = {"K_w", "lambda", "x0"}
-    assert set(result["estimates"]) == names | {"theta0"}
+    assert set(result["estimates"]) == {"K_w", "lambda"} and result["nuisance"] == {}
+    names = {"K_w"}
     assert set(result["intervals_95"]) == names == set(result["identified"]) == set(result["intervals_68"])
     assert result["converged"] is True and result["result"] == "converged" and result["wear"] is True
     assert result["kr"] == "known" and result["k_r_held"] == 2e6  # docs/model.md M9: the scenario's k_r
     assert result["n_wear"] == 2 and result["n_probes"] == 5
     assert result["priors"]["K_w"] == {"kind": "log_uniform", "low": 1e-3, "high": 1.0}
-    assert result["priors"]["x0"]["kind"] == "normal"
     for n in names:
         lo95, hi95 = result["intervals_95"][n]
         lo68, hi68 = result["intervals_68"][n]
@@ -238,16 +251,14 @@ def test_cli_fit_json_intervals_and_plot(cli_fit, wear_files):
     assert set(result["chi2_parts"]) == {"current", "arrivals", "wear"}
     w = result["prediction"]["wear"]
     assert abs(w["front_right"] - truth["wear"]["front_right"]) < 5 * 10e-6
-    # the loss is half chi^2 plus the start's Gaussian priors (weight 1/sigma);
-    # the log-uniform priors of K_w and lambda are flat in the fitted log
-    nuisance = result["nuisance"].values()
-    prior = sum(((v["estimate"] - v["prior"]["centre"]) / v["prior"]["sigma"]) ** 2 for v in nuisance)
-    assert result["loss"] == pytest.approx(0.5 * result["chi2"] + 0.5 * prior, rel=1e-12)
+    # the log-uniform priors of K_w and lambda are flat in the fitted log: the loss is half chi^2
+    assert result["loss"] == pytest.approx(0.5 * result["chi2"], rel=1e-12)
+    assert result["chi2"] == pytest.approx(sum(result["chi2_parts"].values()), rel=1e-12)
     assert plot.stat().st_size > 10_000
 
 
 def test_interval_ends_are_where_the_profile_crosses(cli_fit):
-    """Each reported end of K_w's and lambda's 68% and 95% intervals is a
+    """Each reported end of the 68% and 95% intervals (K_w's here) is a
     crossing of the refitted profile: among the profile points the fit
     computed (the JSON's `profile`), two lie within the root finder's
     tolerance of the end, one below the level (0.5, 1.92) and one at or
@@ -256,10 +267,10 @@ def test_interval_ends_are_where_the_profile_crosses(cli_fit):
     from jaxrail.fitting.intervals import XTOL, half_quantile
 
     result = json.loads(cli_fit[1])
-    for n in ("K_w", "lambda"):
+    for n in result["intervals_95"]:
         prof = result["profile"][n]
         phi, delta = np.array(prof["phi"]), np.array(prof["delta_loss"])
-        ref = 0.05 if n == "K_w" else 0.01  # the scenario's value: phi = ln(value / reference)
+        ref = {"K_w": 0.05, "lambda": 0.01}[n]  # the scenario's value: phi = ln(value / reference)
         for level in ("68", "95"):
             q = half_quantile(int(level) / 100)
             bounds = (result["priors"][n]["low"], result["priors"][n]["high"])
@@ -279,10 +290,9 @@ def test_intervals_option():
 
 
 def test_cli_fit_not_converged_exits_1_with_its_json(wear_files, capsys):
-    f = wear_files
-    args = ["fit", "--example", "4", "--current", str(f / "current.csv"), "--bdot", str(f / "bdot.csv")]
-    args += ["--set", SHORT[0], "--json", "--max-steps", "1", "--intervals", "none"]
-    rc, out = _run_cli(args)
+    rc, out = _run_cli(
+        _fit_args(wear_files) + ["--wear", str(wear_files / "wear.csv"), "--max-steps", "1", "--intervals", "none"]
+    )
     result = json.loads(out)
     assert rc == 1 and result["converged"] is False and "ran out of steps" in result["result"]
     assert "not converged" in capsys.readouterr().err

@@ -236,6 +236,7 @@ def _cli(args, env_extra=None, **kw):
     return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
+@pytest.mark.slow  # a second process compiling the chunk for two devices, 46 s; the engine: test_engine's two devices
 def test_two_host_devices_give_identical_results(reference, tmp_path):
     _, ref_out = reference
     out = tmp_path / "two.nc"
