@@ -197,12 +197,13 @@ def _run_cli(args):
 @pytest.fixture(scope="module")
 def cli_fit(wear_files, tmp_path_factory):
     """`jaxrail fit --wear --starts known --intervals K_w --json --plot` on the
-    synthetic files: (exit code, stdout, plot path). Cheaper than the
-    default: with the start a nuisance the fit runs from four starts, and
-    each profile point refits three parameters; on this short barrel the
-    profiles are rough (contacts open and close), and the default's took
-    12 min (the fit with the start as nuisance: test_noise_free_data_give_back_the_truth;
-    the intervals' coverage, both parameters: the calibration test)."""
+    synthetic files: (exit code, stdout, plot path). With the start a
+    nuisance the fit runs from four starts and each profile point refits
+    three parameters; on this short barrel the profiles are rough (contacts
+    open and close), and the intervals of K_w, lambda and x0 took 694 s in
+    one process, most of it refits. (The fit with the start as nuisance:
+    test_noise_free_data_give_back_the_truth; the intervals' coverage for
+    both parameters: the calibration test.)"""
     plot = tmp_path_factory.mktemp("fit") / "fit.png"
     args = _fit_args(wear_files) + ["--wear", str(wear_files / "wear.csv"), "--plot", str(plot), "--intervals", "K_w"]
     rc, out = _run_cli(args)
