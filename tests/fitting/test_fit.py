@@ -205,15 +205,19 @@ def cli_fit(wear_files, tmp_path_factory):
     test_noise_free_data_give_back_the_truth; the intervals' coverage for
     both parameters: the calibration test.)"""
     plot = tmp_path_factory.mktemp("fit") / "fit.png"
-    args = _fit_args(wear_files) + ["--wear", str(wear_files / "wear.csv"), "--plot", str(plot), "--intervals", "K_w"]
-    rc, out = _run_cli(args)
+    rc, out = _run_cli(_known_start_wear_args(wear_files) + ["--plot", str(plot), "--intervals", "K_w"])
     return rc, out, plot
 
 
 def _fit_args(files):
-    """`jaxrail fit --json` on the synthetic files, the start known."""
+    """`jaxrail fit --json` on the synthetic files of the short barrel."""
     args = ["fit", "--example", "4", "--current", str(files / "current.csv"), "--bdot", str(files / "bdot.csv")]
-    return args + ["--set", SHORT[0], "--json", "--starts", "known"]
+    return args + ["--set", SHORT[0], "--json"]
+
+
+def _known_start_wear_args(files):
+    """`_fit_args` with the front wear and the start known: the cli_fit fixture's problem."""
+    return _fit_args(files) + ["--wear", str(files / "wear.csv"), "--starts", "known"]
 
 
 def test_synth_writes_wear_and_a_probe_at_the_muzzle(wear_files):
@@ -291,9 +295,7 @@ def test_intervals_option():
 
 
 def test_cli_fit_not_converged_exits_1_with_its_json(wear_files, capsys):
-    rc, out = _run_cli(
-        _fit_args(wear_files) + ["--wear", str(wear_files / "wear.csv"), "--max-steps", "1", "--intervals", "none"]
-    )
+    rc, out = _run_cli(_known_start_wear_args(wear_files) + ["--max-steps", "1", "--intervals", "none"])
     result = json.loads(out)
     assert rc == 1 and result["converged"] is False and "ran out of steps" in result["result"]
     assert "not converged" in capsys.readouterr().err
@@ -305,9 +307,7 @@ def test_cli_k_r_known_by_default_and_prior_around_the_scenario(wear_files):
     log-normal prior has the scenario's k_r as median (docs/model.md M9)."""
     from jaxrail.cli.fit import _kr_prior
 
-    f = wear_files
-    base = ["fit", "--example", "4", "--current", str(f / "current.csv"), "--bdot", str(f / "bdot.csv")]
-    base += ["--set", SHORT[0], "--json", "--max-steps", "2", "--intervals", "none", "--scan", "0"]
+    base = _fit_args(wear_files) + ["--max-steps", "2", "--intervals", "none", "--scan", "0"]
     held = json.loads(_run_cli(base + ["--set", "contact.k_r=1e6"])[1])
     assert held["kr"] == "known" and held["k_r_held"] == 1e6 and "k_r" not in held["estimates"]
     prior = json.loads(_run_cli(base + ["--kr", "prior"])[1])
