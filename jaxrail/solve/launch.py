@@ -52,12 +52,16 @@ def breakaway_event(params: Params, y0) -> diffrax.Event:
     condition is scaled by the static hold at the start (a constant, so its
     derivatives stay those of T - hold)."""
 
-    ivy = index(params.circuit.n_modules, "v_y")
+    iy, ivy = index(params.circuit.n_modules, "y"), index(params.circuit.n_modules, "v_y")
 
     def hold_and_thrust(t, y, args):
-        # at v_y = 0: the dense v_y just past the root must not switch the
-        # interferences off (M4) inside the root find
-        f = forces(t, y.at[ivy].set(0.0), args)
+        # at rest, v_y = 0 and y <= 0: the dense solution of the step that
+        # holds the root moves a little (v_y ~ 1e-8 m/s, y ~ 1e-19 m) on both
+        # sides of it, which must not switch the interferences off (M4)
+        # inside the root find: the condition would jump there (by ~10%), and
+        # Newton's method, finding no root, ran out of steps (a launch of the
+        # fit reported failed)
+        f = forces(t, y.at[ivy].set(0.0).at[iy].min(0.0), args)
         return args.friction.mu_s * ((f.N[0] + f.N[1]) + (f.N[2] + f.N[3])), f.T
 
     hold0, _ = hold_and_thrust(0.0, y0, params)

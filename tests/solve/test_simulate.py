@@ -228,6 +228,41 @@ def test_long_barrels_reach_the_muzzle(no04):
     assert np.all(np.diff(speeds) > 0)
 
 
+def test_breakaway_is_located_from_every_start(no04):
+    """The solve split at the first motion (M4, M5; the fit's launches) finds
+    its break-away event from a grid of lateral starts: on the dense solution
+    of the step that holds it the armature moves a little on both sides of
+    the root (v_y ~ 1e-8 m/s, y ~ 1e-19 m), which switched the interferences
+    off inside the root find; the condition jumped there, Newton's method
+    found no root, and 44 of these 64 launches were reported failed."""
+    import diffrax
+
+    from jaxrail.solve.launch import solve_launch
+    from jaxrail.solve.results import result_code
+    from jaxrail.solve.step_control import step_controller
+
+    p = eqx.tree_at(lambda p: p.launcher.L_b, no04.params, 0.05)
+
+    @jax.jit
+    @jax.vmap
+    def codes(x0, theta0):
+        sol = solve_launch(
+            p,
+            Start(x0=x0, theta0=theta0),
+            saveat=diffrax.SaveAt(t1=True),
+            rtol=1e-7,
+            atol=1e-9,
+            controller=step_controller(1e-7, 1e-9, p, contact_steps=False),
+            split_at_breakaway=True,
+        )
+        return result_code(sol.result, sol.ys[-1]), sol.t_breakaway
+
+    x0, theta0 = np.meshgrid(np.linspace(-2e-4, 2e-4, 8), np.linspace(-0.3, 0.3, 8) * DEG)
+    code, t_b = codes(jnp.asarray(x0.ravel()), jnp.asarray(theta0.ravel()))
+    assert np.all(np.asarray(code) == jaxrail.ResultCode.MUZZLE), np.bincount(np.asarray(code))
+    assert np.all((np.asarray(t_b) > 0) & (np.asarray(t_b) < 1e-3))
+
+
 def test_reference_launch_matches_model_md():
     """M9: the centred reference launch peaks near 520 kA, leaves after about
     3.5 ms near 1.75 km/s."""
