@@ -19,12 +19,13 @@ import math
 import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import numpy as np
 import optimistix as optx
 
@@ -66,9 +67,36 @@ def _verbose(**kwargs):
     jax.debug.callback(_progress_update, kwargs["num_steps"][1], kwargs["loss_last_accepted_step"][1])
 
 
+@eqx.filter_custom_jvp
+def _held_residuals(phi, problem: Problem, held, value):
+    """The whitened residuals at phi with the `held` entries at `value`."""
+    return residuals(jnp.where(held, value, phi), problem, diffrax.ForwardMode())
+
+
+@_held_residuals.def_jvp
+def _held_residuals_jvp(primals, tangents):
+    # the Jacobian materialised by forward mode (one solve carrying a tangent per parameter) when
+    # linearised, so that Levenberg-Marquardt's products with J and J^T are products with a matrix
+    # rather than runs of the solve's tangent program and of its transpose (docs/fitting.md, "Cost")
+    phi, problem, held, value = primals
+    r, J = _value_and_jacobian(phi, problem, held, value)
+    return r, J @ tangents[0]
+
+
+def _value_and_jacobian(phi, problem: Problem, held, value):
+    def r_of(p):
+        return residuals(jnp.where(held, value, p), problem, diffrax.ForwardMode())
+
+    def column(e):
+        return jax.jvp(r_of, (phi,), (e,))
+
+    r, J = jax.vmap(column, out_axes=(None, -1))(jnp.eye(phi.shape[0], dtype=phi.dtype))
+    return r, J
+
+
 def _residuals_held(phi, args):
     problem, held, value = args
-    return residuals(jnp.where(held, value, phi), problem, diffrax.ForwardMode())
+    return _held_residuals(phi, problem, held, value)
 
 
 @eqx.filter_jit
@@ -81,13 +109,40 @@ def _least_squares(problem: Problem, phi0, held, value, solver, max_steps: int):
         _residuals_held, solver, phi0, args=args, max_steps=max_steps, throw=False, options={"jac": "fwd"}
     )
     phi = jnp.where(held, value, sol.value)
-    r = residuals(phi, problem, diffrax.ForwardMode())
+    r = sol.state.f_info.residual  # at the last accepted phi, the solution (no solve again)
     return phi, sol.result, sol.stats["num_steps"], 0.5 * jnp.sum(r**2)
+
+
+class LevenbergMarquardt(optx.AbstractGaussNewton):
+    """optimistix's Levenberg-Marquardt (damped Newton steps in a classical
+    trust region, the same fields), which also ends at the loss's round-off
+    floor: once a step has been rejected and the next step it proposes
+    would move phi by less than the Cauchy tolerance (max_i |dphi_i| /
+    (atol + rtol |phi_i|) < 1), it stops at the last accepted phi.
+
+    The loss of a launch is only as smooth as its adaptive solve: a change
+    of phi by 1e-12 can move it by 0.01 (another step sequence). At a
+    minimum optimistix's solver then rejects one shrinking step after
+    another, ~25 of them, until a step of ~1e-16 leaves phi unchanged and
+    passes its test; the steps below the tolerance change nothing that the
+    tolerance resolves (docs/fitting.md, "Cost")."""
+
+    rtol: float
+    atol: float
+    norm: Callable = optx.max_norm
+    descent: optx.DampedNewtonDescent = optx.DampedNewtonDescent(linear_solver=lx.QR())
+    search: optx.ClassicalTrustRegion = optx.ClassicalTrustRegion()
+    verbose: Callable = _verbose
+
+    def terminate(self, fn, y, args, options, state, tags):
+        scaled = jax.tree.map(lambda a, b: jnp.abs(a - b) / (self.atol + self.rtol * jnp.abs(b)), state.y_eval, y)
+        floor = (state.num_steps_since_acceptance > 0) & (self.norm(scaled) < 1.0)
+        return state.terminate | floor, state.result
 
 
 def _solver(rtol: float, atol: float):
     # the same solver with or without a bar, so that both share one compilation
-    return optx.LevenbergMarquardt(rtol=rtol, atol=atol, verbose=_verbose)
+    return LevenbergMarquardt(rtol=rtol, atol=atol)
 
 
 def held_fit(problem: Problem, phi0, held: dict, *, max_steps: int = 60, rtol: float = LM_TOL, atol: float = LM_TOL):
