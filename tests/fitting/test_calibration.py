@@ -7,9 +7,11 @@ The interval of parameter j at level L is {phi_j : 2 (profile(phi_j) -
 optimum) <= chi^2_1(L)} (`jaxrail.fitting.intervals`), so it holds the
 truth exactly when the likelihood-ratio statistic at the truth,
 W_j = 2 (profile(truth_j) - optimum), is below that quantile. Each
-replicate needs two least-squares fits per parameter (the optimum and the
-profile at the truth), batched with jax.vmap; no verdict rests on one
-optimiser path, only on the count over all replicates.
+replicate needs a fit of both parameters, per parameter a fit with it held
+at its truth, and a refit of both from the lowest of these points (the
+optimum, as `fit_with_intervals` restarts from a lower profile point),
+batched with jax.vmap. No verdict rests on one optimiser path, only on the count
+over all replicates.
 
 Set-up: No.04 on a 0.3 m barrel, current every 2 us (2 kA), 3 probes, the
 last at the muzzle (0.5 us), both corners' wear (2 um), the start known;
@@ -87,13 +89,24 @@ def test_profile_intervals_hold_the_truth_at_their_level():
     ok = 0  # optimistix's "successful"
     phi_hat, loss_hat, res = batch([False, False], jnp.zeros((N_REPLICATES, 2)), jnp.asarray(phi_true) * 0.0)
     assert np.mean(np.asarray(res) == ok) > 0.9
-    counts = {}
+    points, profiles = [(phi_hat, loss_hat)], {}
     for j, name in enumerate(("K_w", "lambda")):
         held = [k == j for k in range(2)]
-        value = jnp.asarray(phi_true) * jnp.asarray(held)
-        _, loss_t, res_t = batch(held, value, phi_hat)
-        W = 2 * (np.asarray(loss_t) - np.asarray(loss_hat))
-        good = (np.asarray(res) == ok) & (np.asarray(res_t) == ok)
+        phi_t, loss_t, res_t = batch(held, jnp.asarray(phi_true) * jnp.asarray(held), phi_hat)
+        profiles[name] = np.asarray(loss_t), np.asarray(res_t) == ok
+        points.append((phi_t, loss_t))
+    # the optimum: a profile point below the fit's loss is in a better minimum, from which the intervals
+    # refit (`fit_with_intervals`); so here too, all parameters from the lowest point found
+    losses = np.stack([np.asarray(loss) for _, loss in points])
+    lowest = np.argmin(losses, axis=0)
+    start = np.stack([np.asarray(phi) for phi, _ in points])[lowest, np.arange(N_REPLICATES)]
+    _, loss_refit, _ = batch([False, False], jnp.zeros((N_REPLICATES, 2)), jnp.asarray(start))
+    optimum = np.minimum(np.asarray(loss_refit), losses.min(axis=0))
+    lower = int(np.sum(losses[1:].min(axis=0) < np.asarray(loss_hat) - 1e-9))
+    counts = {"fits below a profile point": lower}
+    for name, (loss_t, converged) in profiles.items():
+        W = 2 * (loss_t - optimum)
+        good = (np.asarray(res) == ok) & converged
         n = int(good.sum())
         counts[name] = {lv: int(np.sum(W[good] <= chi2.ppf(lv, 1))) for lv in (0.68, 0.95)} | {"n": n}
         # a binomial bound that fails with probability < 0.2% per check for calibrated intervals
