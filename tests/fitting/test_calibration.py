@@ -7,10 +7,12 @@ The interval of parameter j at level L is {phi_j : 2 (profile(phi_j) -
 optimum) <= chi^2_1(L)} (`jaxrail.fitting.intervals`), so it holds the
 truth exactly when the likelihood-ratio statistic at the truth,
 W_j = 2 (profile(truth_j) - optimum), is below that quantile. Each
-replicate needs a fit of both parameters, per parameter a fit with it held
-at its truth, and a refit of both from the lowest of these points (the
-optimum, as `fit_with_intervals` restarts from a lower profile point),
-batched with jax.vmap. No verdict rests on one optimiser path, only on the count
+replicate needs a fit of both parameters, per parameter the profile at
+its truth (a fit of the other with it held there, from the estimate and from
+the truth, the lower kept: a profile is a minimum, and one warm start can
+stop in another local minimum, which overstates W), and a refit of both from
+the lowest of these points (the optimum, as `fit_with_intervals` restarts
+from a lower profile point), batched with jax.vmap. No verdict rests on one optimiser path, only on the count
 over all replicates.
 
 Set-up: No.04 on a 0.3 m barrel, current every 2 us (2 kA), 3 probes, the
@@ -31,6 +33,7 @@ import numpy as np
 from scipy.stats import binom, chi2
 
 from jaxrail import fitting as fit
+from jaxrail.fitting.intervals import LOWER_TOL
 from jaxrail.fitting.least_squares import LM_TOL, _least_squares, _solver
 from jaxrail.scenario.config import load_scenario
 
@@ -92,8 +95,13 @@ def test_profile_intervals_hold_the_truth_at_their_level():
     points, profiles = [(phi_hat, loss_hat)], {}
     for j, name in enumerate(("K_w", "lambda")):
         held = [k == j for k in range(2)]
-        phi_t, loss_t, res_t = batch(held, jnp.asarray(phi_true) * jnp.asarray(held), phi_hat)
-        profiles[name] = np.asarray(loss_t), np.asarray(res_t) == ok
+        # the profile at the truth is a minimum over the other parameter: refit from the fit's estimate
+        # and from the truth, keep the lower (one warm start can stop in another local minimum)
+        runs = [batch(held, jnp.asarray(phi_true) * jnp.asarray(held), jnp.asarray(p0)) for p0 in (phi_hat, phi_true)]
+        phi_r, loss_r, res_r = (np.stack([np.asarray(r[k]) for r in runs]) for k in range(3))
+        pick = np.argmin(np.where(res_r == ok, loss_r, np.inf), axis=0)
+        phi_t, loss_t, res_t = (a[pick, np.arange(N_REPLICATES)] for a in (phi_r, loss_r, res_r))
+        profiles[name] = loss_t, res_t == ok
         points.append((phi_t, loss_t))
     # the optimum: a profile point below the fit's loss is in a better minimum, from which the intervals
     # refit (`fit_with_intervals`); so here too, all parameters from the lowest point found
@@ -102,7 +110,7 @@ def test_profile_intervals_hold_the_truth_at_their_level():
     start = np.stack([np.asarray(phi) for phi, _ in points])[lowest, np.arange(N_REPLICATES)]
     _, loss_refit, _ = batch([False, False], jnp.zeros((N_REPLICATES, 2)), jnp.asarray(start))
     optimum = np.minimum(np.asarray(loss_refit), losses.min(axis=0))
-    lower = int(np.sum(losses[1:].min(axis=0) < np.asarray(loss_hat) - 1e-9))
+    lower = int(np.sum(losses[1:].min(axis=0) < np.asarray(loss_hat) - LOWER_TOL))
     counts = {"fits below a profile point": lower}
     for name, (loss_t, converged) in profiles.items():
         W = 2 * (loss_t - optimum)
