@@ -3,8 +3,10 @@
 
 For a parameter phi_j the profile is the loss minimised over all the others
 at fixed phi_j (a refit, `least_squares.held_fit`, warm-started from the
-nearest profile point already computed, moved along the Laplace regression
-of the others on phi_j). The level-L interval is where the profile rises by
+nearest profile point already computed on each side, moved along the
+Laplace regression of the others on phi_j; where the two starts differ, the
+lower of the two refits: neighbours in different local minima of the start
+would otherwise leave the profile rough). The level-L interval is where the profile rises by
 q_L / 2 above the optimum, q_L the chi^2(1) quantile (0.5 at 68%, 1.92 at
 95%): Wilks's likelihood-ratio interval, invariant under reparametrisation,
 so the same interval in log K_w as in K_w. Each crossing is bracketed by
@@ -87,11 +89,18 @@ class _Profile:
         x = float(x)
         if x in self.points:
             return self.points[x][0]
-        near = min(self.points, key=lambda a: abs(a - x))
-        guess = self.points[near][1] + (x - near) * self.slope
+        below, above = [a for a in self.points if a < x], [a for a in self.points if a > x]
+        guesses = [self.points[a][1] + (x - a) * self.slope for a in ([max(below)] if below else [])]
+        guesses += [self.points[a][1] + (x - a) * self.slope for a in ([min(above)] if above else [])]
+        if len(guesses) == 2 and np.max(np.abs(guesses[1] - guesses[0])) < XTOL:
+            guesses = guesses[:1]  # the same start to the profile's resolution
         t0 = time.perf_counter()
-        phi, loss, _, steps, _ = held_fit(self.problem, guess, {self.name: x}, max_steps=self.max_steps)
-        self.counter[0] += 1
+        fits = []
+        for guess in guesses:  # from the neighbour on each side, where they differ: keep the lower
+            phi, loss, _, steps, _ = held_fit(self.problem, guess, {self.name: x}, max_steps=self.max_steps)
+            self.counter[0] += 1
+            fits.append((loss, steps, phi))
+        loss, steps, phi = min(fits, key=lambda f: f[0] if np.isfinite(f[0]) else np.inf)
         d = loss - self.result.loss
         if os.environ.get("JAXRAIL_FIT_LOG"):  # one line per profile refit, for studies of the cost
             wall = time.perf_counter() - t0
