@@ -280,7 +280,11 @@ CLI_SMALL, CLI_LARGE = 512, 8704
 
 
 def cli_command(n: int) -> list[str]:
-    return ["jaxrail", "ensemble", "--example", "04", "--n", str(n), "--seed", "3", "--rtol", "1e-6", "--atol", "1e-9"]
+    # the console script of this interpreter's environment (an environment not activated has it
+    # beside python, not on PATH)
+    here = Path(sys.executable).with_name("jaxrail")
+    exe = str(here) if here.exists() else "jaxrail"
+    return [exe, "ensemble", "--example", "04", "--n", str(n), "--seed", "3", "--rtol", "1e-6", "--atol", "1e-9"]
 
 
 def cli_time(n: int, cache_dir: str) -> tuple[float, dict]:
