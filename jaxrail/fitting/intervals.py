@@ -6,10 +6,10 @@ at fixed phi_j (a refit, `least_squares.held_fit`, warm-started from the
 nearest profile point already computed on each side, moved along the
 Laplace regression of the others on phi_j; where the two starts differ, the
 lower of the two refits: neighbours in different local minima of the start
-would otherwise leave the profile rough). The level-L interval is where the profile rises by
-q_L / 2 above the optimum, q_L the chi^2(1) quantile (0.5 at 68%, 1.92 at
-95%): Wilks's likelihood-ratio interval, invariant under reparametrisation,
-so the same interval in log K_w as in K_w. Each crossing is bracketed by
+would otherwise leave the profile rough). The level-L interval is where
+the profile rises by q_L / 2 above the optimum, q_L the chi^2(1) quantile
+(0.5 at 68%, 1.92 at 95%): Wilks's likelihood-ratio interval, invariant
+under reparametrisation, so the same interval in log K_w as in K_w. Each crossing is bracketed by
 steps out from the estimate (the first from the Laplace standard error) and
 then found by Brent's method on the refitted profile (scipy.optimize.brentq,
 to XTOL in phi), never interpolated across a grid.

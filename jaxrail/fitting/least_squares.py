@@ -77,7 +77,7 @@ def _held_residuals(phi, problem: Problem, held, value):
 def _held_residuals_jvp(primals, tangents):
     # the Jacobian materialised by forward mode (one solve carrying a tangent per parameter) when
     # linearised, so that Levenberg-Marquardt's products with J and J^T are products with a matrix
-    # rather than runs of the solve's tangent program and of its transpose (docs/fitting.md, "Cost")
+    # rather than runs of the solve's tangent program and of its transpose (docs/fitting.md, "Optimiser")
     phi, problem, held, value = primals
     r, J = _value_and_jacobian(phi, problem, held, value)
     return r, J @ tangents[0]
@@ -125,7 +125,7 @@ class LevenbergMarquardt(optx.AbstractGaussNewton):
     minimum optimistix's solver then rejects one shrinking step after
     another, ~25 of them, until a step of ~1e-16 leaves phi unchanged and
     passes its test; the steps below the tolerance change nothing that the
-    tolerance resolves (docs/fitting.md, "Cost")."""
+    tolerance resolves (docs/fitting.md, "Optimiser")."""
 
     rtol: float
     atol: float
