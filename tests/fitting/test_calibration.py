@@ -12,8 +12,8 @@ its truth (a fit of the other with it held there, from the estimate and from
 the truth, the lower kept: a profile is a minimum, and one warm start can
 stop in another local minimum, which overstates W), and a refit of both from
 the lowest of these points (the optimum, as `fit_with_intervals` restarts
-from a lower profile point), batched with jax.vmap. No verdict rests on one optimiser path, only on the count
-over all replicates.
+from a lower profile point), batched with jax.vmap. No verdict rests on
+one optimiser path, only on the count over all replicates.
 
 Set-up: No.04 on a 0.3 m barrel, current every 2 us (2 kA), 3 probes, the
 last at the muzzle (0.5 us), both corners' wear (2 um), the start known;
