@@ -36,6 +36,7 @@ import sys
 import time
 from collections.abc import Sequence
 
+import jax.numpy as jnp
 import numpy as np
 from scipy.optimize import brentq
 from scipy.stats import chi2
@@ -84,8 +85,8 @@ class _Profile:
         self.slope = col / cov[j, j] if cov[j, j] > 0 and np.isfinite(cov[j, j]) else np.zeros(len(result.phi))
         self.counter = counter
 
-    def delta(self, x: float) -> float:
-        """Profile loss minus the optimum's at phi_j = x."""
+    def delta(self, x: float, start=None) -> float:
+        """Profile loss minus the optimum's at phi_j = x (start: one more warm start)."""
         x = float(x)
         if x in self.points:
             return self.points[x][0]
@@ -94,6 +95,7 @@ class _Profile:
         guesses += [self.points[a][1] + (x - a) * self.slope for a in ([min(above)] if above else [])]
         if len(guesses) == 2 and np.max(np.abs(guesses[1] - guesses[0])) < XTOL:
             guesses = guesses[:1]  # the same start to the profile's resolution
+        guesses += [] if start is None else [np.asarray(start)]
         t0 = time.perf_counter()
         fits = []
         for guess in guesses:  # from the neighbour on each side, where they differ: keep the lower
@@ -143,6 +145,36 @@ def _crossing(prof: _Profile, side: int, level_half: float, bound: float, first_
     return float(root), True
 
 
+def _mirrored(problem: Problem, phi) -> np.ndarray | None:
+    """phi of the mirrored start (x0, theta0 -> -x0, -theta0, the others
+    kept), where both are fitted: mirrored starts give mirrored motion
+    (M10 behaviour 2), and only the wear tells the two apart."""
+    if not {"x0", "theta0"} <= set(problem.names):
+        return None
+    values = np.array(problem.values(jnp.asarray(phi)))
+    for name in ("x0", "theta0"):
+        values[problem.names.index(name)] *= -1.0
+    return np.asarray(problem.phi(jnp.asarray(values)))
+
+
+def _beyond(prof: _Profile, m: float, side: int, level_half: float, bound: float, first_step: float):
+    """From m (inside the level, the mirrored basin), where the profile
+    crosses level_half going further on `side`, and whether it did inside the bound."""
+    a, step = m, first_step
+    limit = bound if math.isfinite(bound) else m + side * OPEN_LIMIT
+    while True:
+        b = m + side * step
+        if (b - limit) * side >= 0:
+            b = limit
+        if prof.delta(b) >= level_half:
+            break
+        a = b
+        if b == limit:
+            return (bound if math.isfinite(bound) else None), False
+        step *= 2.0
+    return float(brentq(lambda x: prof.delta(x) - level_half, a, b, xtol=XTOL, rtol=1e-10, maxiter=40)), True
+
+
 def profile_intervals(
     problem: Problem,
     result: FitResult,
@@ -171,12 +203,21 @@ def profile_intervals(
         j = problem.names.index(name)
         prof = _Profile(problem, result, j, max_steps, counter, check_lower)
         se = math.sqrt(cov[j, j]) if np.isfinite(cov[j, j]) and cov[j, j] > 0 else 0.5
+        # the start's mirrored basin: where its profile point lies inside a level, that side of the
+        # interval is the far end of the mirrored basin (the hull of both; docs/fitting.md, "Intervals")
+        mirror = _mirrored(problem, result.phi) if name in ("x0", "theta0") else None
+        m = None if mirror is None or abs(mirror[j] - result.phi[j]) <= XTOL else float(mirror[j])
+        d_m = prof.delta(m, start=mirror) if m is not None else math.inf
         identified = True
         for lv in levels:
             q = half_quantile(lv)
             ends = []
             for side, bound in ((-1, lower[j]), (1, upper[j])):
-                x, closed = _crossing(prof, side, q, float(bound), min(max(math.sqrt(2 * q) * se, 0.01), 2.0))
+                step = min(max(math.sqrt(2 * q) * se, 0.01), 2.0)
+                if d_m < q and (m - result.phi[j]) * side > 0:
+                    x, closed = _beyond(prof, m, side, q, float(bound), step)
+                else:
+                    x, closed = _crossing(prof, side, q, float(bound), step)
                 identified &= closed or lv != max(levels)
                 ends.append(x)
             vals = [None if x is None else float(_value(problem, j, x)) for x in ends]

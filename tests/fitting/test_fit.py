@@ -184,6 +184,32 @@ def test_noise_free_data_give_back_the_truth():
     assert not fit.gauss_newton_stationary(problem, np.zeros_like(r.phi), held)
 
 
+def test_start_intervals_cover_both_mirrored_basins():
+    """Without the wear, mirrored starts give mirrored motion and the same
+    current and arrivals (M10 behaviour 2), and a start prior centred on 0
+    is mirror-symmetric too: the loss has two equal minima, (x0, theta0) and
+    (-x0, -theta0). The 95% interval of x0 then holds both (the hull of the
+    two basins, `intervals._beyond`); the profile between them need not stay
+    below the level."""
+    from jaxrail.fitting.intervals import half_quantile, profile_intervals
+
+    centred = ["start.x0=0", "start.theta0=0"]
+    truth = load_scenario(example=4, overrides=SHORT + TRUTH + ["start.x0=1e-4"])
+    s = synth.synthesize(truth, current_noise=0.0, arrival_noise=0.0, n_probes=6, seed=3)
+    problem = fit.make_problem(load_scenario(example=4, overrides=SHORT + centred), measurements(s.current, s.arrivals))
+    r = fit.fit(problem, progress=False, scan=None)
+    iv = profile_intervals(problem, r, names=["x0"], check_lower=False)
+    x0 = r.estimates["x0"]
+    assert abs(x0) > 0.2 * r.std_errors["x0"]  # two basins apart, not one at the centre
+    lo, hi = iv["intervals"]["95"]["x0"]
+    assert lo < -abs(x0) and abs(x0) < hi, (lo, hi, x0)
+    # the mirrored basin's profile point: as low as the optimum, to the solves' round-off
+    j = problem.names.index("x0")
+    mirrored = float(problem.phi(jnp.asarray([-v if n in ("x0", "theta0") else v for n, v in r.estimates.items()]))[j])
+    prof = dict(zip(iv["profile"]["x0"]["phi"], iv["profile"]["x0"]["delta_loss"]))
+    assert abs(prof[min(prof, key=lambda a: abs(a - mirrored))]) < 0.1 * half_quantile(0.68)
+
+
 def _run_cli(args):
     import contextlib
     import io
