@@ -9,10 +9,14 @@ lower of the two refits: neighbours in different local minima of the start
 would otherwise leave the profile rough). The level-L interval is where
 the profile rises by q_L / 2 above the optimum, q_L the chi^2(1) quantile
 (0.5 at 68%, 1.92 at 95%): Wilks's likelihood-ratio interval, invariant
-under reparametrisation, so the same interval in log K_w as in K_w. Each crossing is bracketed by
-steps out from the estimate (the first from the Laplace standard error) and
-then found by Brent's method on the refitted profile (scipy.optimize.brentq,
-to XTOL in phi), never interpolated across a grid.
+under reparametrisation, so the same interval in log K_w as in K_w. Each
+crossing is bracketed by steps out from the estimate (the first from the
+Laplace standard error) and then found by Brent's method on the refitted
+profile (scipy.optimize.brentq, to XTOL in phi), never interpolated across
+a grid. For the start (x0, theta0) the profile is also refitted at the
+mirrored start (-x0, -theta0, M10 behaviour 2); where that point lies
+inside a level, the side towards it is searched from there: the interval is
+the hull of both basins.
 
 Inside a uniform prior's range (K_w, lambda: log-uniform) the loss is the
 negative log posterior, so the profile is that of the posterior too. Where
@@ -91,8 +95,8 @@ class _Profile:
         if x in self.points:
             return self.points[x][0]
         below, above = [a for a in self.points if a < x], [a for a in self.points if a > x]
-        guesses = [self.points[a][1] + (x - a) * self.slope for a in ([max(below)] if below else [])]
-        guesses += [self.points[a][1] + (x - a) * self.slope for a in ([min(above)] if above else [])]
+        nearest = ([max(below)] if below else []) + ([min(above)] if above else [])
+        guesses = [self.points[a][1] + (x - a) * self.slope for a in nearest]
         if len(guesses) == 2 and np.max(np.abs(guesses[1] - guesses[0])) < XTOL:
             guesses = guesses[:1]  # the same start to the profile's resolution
         guesses += [] if start is None else [np.asarray(start)]
@@ -113,10 +117,11 @@ class _Profile:
         return d
 
 
-def _crossing(prof: _Profile, side: int, level_half: float, bound: float, first_step: float):
-    """phi_j where the profile crosses level_half on `side` (+1/-1) and
+def _crossing(prof: _Profile, side: int, level_half: float, bound: float, first_step: float, centre=None):
+    """phi_j where the profile crosses level_half on `side` (+1/-1) of
+    `centre` (a computed point inside the level; default the estimate) and
     whether it did inside the prior bound (False: open, the bound returned)."""
-    x0 = float(prof.result.phi[prof.j])
+    x0 = float(prof.result.phi[prof.j]) if centre is None else float(centre)
     # a bracket from the cached points first
     inside = [a for a, (d, _) in prof.points.items() if (a - x0) * side >= 0 and d < level_half]
     outside = [a for a, (d, _) in prof.points.items() if (a - x0) * side > 0 and d >= level_half]
@@ -138,7 +143,7 @@ def _crossing(prof: _Profile, side: int, level_half: float, bound: float, first_
             a = b
             if b == limit:
                 return (bound if math.isfinite(bound) else None), False
-            # next step: where a parabola through the estimate and this point would cross, at least doubled
+            # next step: where a parabola through the centre and this point would cross, at least doubled
             grow = math.sqrt(level_half / d) if d > 1e-6 else 4.0
             step = abs(b - x0) * min(max(grow * 1.2, 2.0), 4.0)
     root = brentq(lambda x: prof.delta(x) - level_half, a, b, xtol=XTOL, rtol=1e-10, maxiter=40)
@@ -155,24 +160,6 @@ def _mirrored(problem: Problem, phi) -> np.ndarray | None:
     for name in ("x0", "theta0"):
         values[problem.names.index(name)] *= -1.0
     return np.asarray(problem.phi(jnp.asarray(values)))
-
-
-def _beyond(prof: _Profile, m: float, side: int, level_half: float, bound: float, first_step: float):
-    """From m (inside the level, the mirrored basin), where the profile
-    crosses level_half going further on `side`, and whether it did inside the bound."""
-    a, step = m, first_step
-    limit = bound if math.isfinite(bound) else m + side * OPEN_LIMIT
-    while True:
-        b = m + side * step
-        if (b - limit) * side >= 0:
-            b = limit
-        if prof.delta(b) >= level_half:
-            break
-        a = b
-        if b == limit:
-            return (bound if math.isfinite(bound) else None), False
-        step *= 2.0
-    return float(brentq(lambda x: prof.delta(x) - level_half, a, b, xtol=XTOL, rtol=1e-10, maxiter=40)), True
 
 
 def profile_intervals(
@@ -213,11 +200,9 @@ def profile_intervals(
             q = half_quantile(lv)
             ends = []
             for side, bound in ((-1, lower[j]), (1, upper[j])):
+                beyond_mirror = d_m < q and (m - result.phi[j]) * side > 0
                 step = min(max(math.sqrt(2 * q) * se, 0.01), 2.0)
-                if d_m < q and (m - result.phi[j]) * side > 0:
-                    x, closed = _beyond(prof, m, side, q, float(bound), step)
-                else:
-                    x, closed = _crossing(prof, side, q, float(bound), step)
+                x, closed = _crossing(prof, side, q, float(bound), step, centre=m if beyond_mirror else None)
                 identified &= closed or lv != max(levels)
                 ends.append(x)
             vals = [None if x is None else float(_value(problem, j, x)) for x in ends]

@@ -67,10 +67,12 @@ def _verbose(**kwargs):
     jax.debug.callback(_progress_update, kwargs["num_steps"][1], kwargs["loss_last_accepted_step"][1])
 
 
-@eqx.filter_custom_jvp
-def _held_residuals(phi, problem: Problem, held, value):
+def _residuals_at(phi, problem: Problem, held, value):
     """The whitened residuals at phi with the `held` entries at `value`."""
     return residuals(jnp.where(held, value, phi), problem, diffrax.ForwardMode())
+
+
+_held_residuals = eqx.filter_custom_jvp(_residuals_at)
 
 
 @_held_residuals.def_jvp
@@ -84,11 +86,8 @@ def _held_residuals_jvp(primals, tangents):
 
 
 def _value_and_jacobian(phi, problem: Problem, held, value):
-    def r_of(p):
-        return residuals(jnp.where(held, value, p), problem, diffrax.ForwardMode())
-
     def column(e):
-        return jax.jvp(r_of, (phi,), (e,))
+        return jax.jvp(lambda p: _residuals_at(p, problem, held, value), (phi,), (e,))
 
     r, J = jax.vmap(column, out_axes=(None, -1))(jnp.eye(phi.shape[0], dtype=phi.dtype))
     return r, J

@@ -189,8 +189,8 @@ def test_start_intervals_cover_both_mirrored_basins():
     current and arrivals (M10 behaviour 2), and a start prior centred on 0
     is mirror-symmetric too: the loss has two equal minima, (x0, theta0) and
     (-x0, -theta0). The 95% interval of x0 then holds both (the hull of the
-    two basins, `intervals._beyond`); the profile between them need not stay
-    below the level."""
+    two basins: the crossing searched from the mirrored point); the profile
+    between them need not stay below the level."""
     from jaxrail.fitting.intervals import half_quantile, profile_intervals
 
     centred = ["start.x0=0", "start.theta0=0"]
