@@ -28,7 +28,8 @@ profile interval of parameter j holds the truth exactly when the
 likelihood-ratio statistic at the truth, W_j = 2 (profile(truth_j) -
 optimum), is at most chi^2_1(L) (jaxrail.fitting.intervals). Per data set:
 the optimum from the four start quadrants (as `fit`), the profile at the
-truth of K_w and of lambda; all as vmapped
+truth of K_w and of lambda (each refitted from two warm starts, the optimum
+and the whole truth, the lower kept); all as vmapped
 Levenberg-Marquardt solves of the fit's own compiled function, the current
 cut to the samples every set has (t <= 0.98 x the shortest last arrival).
 Widths and "identified" (the 95% interval inside K_w's prior range) there
@@ -60,7 +61,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.integrate import solve_ivp
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -84,72 +84,6 @@ SEED0 = 1700  # data set k uses numpy seed SEED0 + k (truth, start and noise)
 
 def log(msg):
     print(msg, file=sys.stderr, flush=True)
-
-
-def independent_launch(p: dict, positions, rtol=1e-9, atol=1e-11):
-    """model_numpy's right-hand side integrated by SciPy's DOP853 piecewise
-    between trigger times (the fired modules fixed per piece, as its
-    solve_scipy), to the muzzle event. Returns the current every DT from 0 to
-    the exit, the arrival times at `positions` (events y = p; a probe at the
-    muzzle is the muzzle event's time), the exit time, W_1, W_2 and v_y there."""
-    K = len(p["t_trigger"])
-    o = 2 * K
-    iy = o + model_numpy.IY
-    L_b, t_max = p["L_b"], p["t_max"]
-    positions = np.asarray(positions, dtype=float)
-    at_muzzle = np.abs(positions - L_b) <= 1e-12 * L_b
-
-    def muzzle(t, y, *args):
-        return y[iy] - L_b
-
-    muzzle.terminal, muzzle.direction = True, 1.0
-
-    def probe(q):
-        def ev(t, y, *args):
-            return y[iy] - q
-
-        ev.terminal, ev.direction = False, 1.0
-        return ev
-
-    events = [muzzle] + [probe(q) for q in positions[~at_muzzle]]
-    breaks = np.unique(np.concatenate([[0.0], p["t_trigger"][p["t_trigger"] < t_max], [t_max]]))
-    y0 = model_numpy.initial_state(p)
-    pieces, inner, t_exit, z_exit = [], np.full(int((~at_muzzle).sum()), np.nan), None, None
-    for t_a, t_b in zip(breaks[:-1], breaks[1:]):
-        closed = p["t_trigger"] <= t_a
-        sol = solve_ivp(
-            model_numpy.rhs,
-            (t_a, t_b),
-            y0,
-            method="DOP853",
-            rtol=rtol,
-            atol=atol,
-            events=events,
-            args=(p, closed),
-            dense_output=True,
-        )
-        if sol.status < 0:
-            raise RuntimeError(sol.message)
-        pieces.append((t_a, sol.t[-1], sol.sol))
-        for k, te in enumerate(sol.t_events[1:]):
-            if len(te) and np.isnan(inner[k]):
-                inner[k] = te[0]
-        y0 = sol.y[:, -1]
-        if sol.status == 1:
-            t_exit, z_exit = float(sol.t_events[0][0]), sol.y_events[0][0]
-            break
-    if t_exit is None or np.any(np.isnan(inner)):
-        raise RuntimeError("the independent launch did not reach the muzzle")
-    arrivals = np.full(len(positions), t_exit)
-    arrivals[~at_muzzle] = inner
-    t = np.arange(0.0, t_exit, DT)
-    current = np.empty_like(t)
-    for t_a, t_e, f in pieces:
-        m = (t >= t_a) & (t <= t_e)
-        if m.any():
-            current[m] = f(t[m])[K:o].sum(axis=0)
-    wear = np.array([z_exit[o + model_numpy.IW1], z_exit[o + model_numpy.IW2]])
-    return t, current, arrivals, t_exit, wear, float(z_exit[o + model_numpy.IVY])
 
 
 def draw(k: int) -> tuple[dict, np.random.Generator]:
@@ -181,7 +115,7 @@ def make_data(config: str, k: int, out: Path) -> dict:
         truth.update(x0=float(p["x0"]), theta0=float(p["theta0"]))  # the drawn start not used
     p.update(L_b=cfg["L_b"], **truth)
     t0 = time.perf_counter()
-    t, i_clean, arr_clean, t_exit, wear, v_exit = independent_launch(p, cfg["positions"])
+    t, i_clean, arr_clean, t_exit, wear, v_exit = model_numpy.solve_diagnostics(p, cfg["positions"], DT)
     wall = time.perf_counter() - t0
     d.mkdir(parents=True, exist_ok=True)
     note = f"model_numpy (independent), No.04 set-up, {config}, data set {k}: {truth}"
@@ -366,8 +300,12 @@ def batch(sets, wear: bool, out: Path, t_cut: float, chunk: int) -> list[dict]:
         j = problem.names.index(nm)
         held = [k == j for k in range(p)]
         value = phi_true * np.asarray(held)
+        # two warm starts, the lower kept (as the CI test): the optimum with the
+        # held parameter at its truth, and the whole truth (start included)
         _, ls, res, _ = run(held, value, np.where(np.asarray(held), phi_true, phi_hat))
-        W[nm] = (2 * (ls - loss_hat), res)
+        _, ls2, res2, _ = run(held, value, phi_true)
+        lower = ls2 < ls
+        W[nm] = (2 * (np.where(lower, ls2, ls) - loss_hat), np.where(lower, res2, res))
     J = np.asarray(jac(currents, arrivals, wears, jnp.asarray(phi_hat)))
     rows = []
     for k in range(real):

@@ -48,7 +48,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.integrate import solve_ivp
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -82,65 +81,6 @@ def log(msg):
     print(msg, file=sys.stderr, flush=True)
 
 
-def independent_launch(p: dict, positions, rtol=1e-10, atol=1e-12):
-    """The launch of model_numpy's right-hand side, piecewise between trigger
-    times (fixed set of fired modules per piece, as its solve_scipy), to the
-    muzzle. Returns (current at 0, DT, .. < exit time, arrival times, exit time)."""
-    K = len(p["t_trigger"])
-    iy = 2 * K + model_numpy.IY
-    L_b, t_max = p["L_b"], p["t_max"]
-    positions = np.asarray(positions, dtype=float)
-
-    def muzzle(t, y, *args):
-        return y[iy] - L_b
-
-    muzzle.terminal, muzzle.direction = True, 1.0
-
-    def probe(q):
-        def ev(t, y, *args):
-            return y[iy] - q
-
-        ev.terminal, ev.direction = False, 1.0
-        return ev
-
-    events = [muzzle] + [probe(q) for q in positions]
-    breaks = np.unique(np.concatenate([[0.0], p["t_trigger"][p["t_trigger"] < t_max], [t_max]]))
-    y0 = model_numpy.initial_state(p)
-    pieces, arrivals, t_exit = [], np.full(len(positions), np.nan), None
-    for t_a, t_b in zip(breaks[:-1], breaks[1:]):
-        closed = p["t_trigger"] <= t_a
-        sol = solve_ivp(
-            model_numpy.rhs,
-            (t_a, t_b),
-            y0,
-            method="DOP853",
-            rtol=rtol,
-            atol=atol,
-            events=events,
-            args=(p, closed),
-            dense_output=True,
-        )
-        if sol.status < 0:
-            raise RuntimeError(sol.message)
-        pieces.append((t_a, sol.t[-1], sol.sol))
-        for k, te in enumerate(sol.t_events[1:]):
-            if len(te) and np.isnan(arrivals[k]):
-                arrivals[k] = te[0]
-        y0 = sol.y[:, -1]
-        if sol.status == 1:
-            t_exit = float(sol.t_events[0][0])
-            break
-    if t_exit is None or np.any(np.isnan(arrivals)):
-        raise RuntimeError("the independent launch did not reach the muzzle")
-    t = np.arange(0.0, t_exit, DT)
-    current = np.empty_like(t)
-    for t_a, t_e, f in pieces:
-        m = (t >= t_a) & (t <= t_e)
-        if m.any():
-            current[m] = f(t[m])[K : 2 * K].sum(axis=0)
-    return t, current, arrivals, t_exit
-
-
 def make_data(truth_name: str, seeds, out: Path) -> dict:
     p = model_numpy.example_params(4)
     p.update(k_r=1e6, **TRUTHS[truth_name])  # docs/model.md M9: k_r = 1e6 N/m
@@ -148,13 +88,13 @@ def make_data(truth_name: str, seeds, out: Path) -> dict:
     t0 = time.perf_counter()
     try:
         atol = 1e-12
-        t, i_clean, arr_clean, t_exit = independent_launch(p, positions, atol=atol)
+        t, i_clean, arr_clean, t_exit = model_numpy.solve_diagnostics(p, positions, DT, rtol=1e-10, atol=atol)[:4]
     except RuntimeError:  # DOP853's step underflows at a contact kink for some truths
         atol = 1e-11
-        t, i_clean, arr_clean, t_exit = independent_launch(p, positions, atol=atol)
+        t, i_clean, arr_clean, t_exit = model_numpy.solve_diagnostics(p, positions, DT, rtol=1e-10, atol=atol)[:4]
     wall = time.perf_counter() - t0
     # solver check: a 100x looser solve must agree far below the noise
-    _, i_loose, arr_loose, _ = independent_launch(p, positions, rtol=1e-8, atol=1e-10)
+    _, i_loose, arr_loose, _ = model_numpy.solve_diagnostics(p, positions, DT, rtol=1e-8, atol=1e-10)[:4]
     n = min(len(i_loose), len(i_clean))
     check = {
         "arrival_max_diff_s_vs_rtol1e-8": float(np.max(np.abs(arr_loose - arr_clean))),

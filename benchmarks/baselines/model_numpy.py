@@ -306,6 +306,73 @@ def summarize(ts, ys, p, status="muzzle"):
 # --------------------------------------------------------------------------
 # SciPy reference solver
 # --------------------------------------------------------------------------
+def solve_diagnostics(p: dict, positions, dt: float, rtol=1e-9, atol=1e-11):
+    """What a launcher's diagnostics would record: `rhs` integrated by SciPy's
+    DOP853 piecewise between trigger times (the fired modules fixed per piece,
+    as in `solve_scipy`) to the muzzle event. Returns the current [A] every
+    `dt` [s] from 0 to the exit, the arrival times [s] at `positions` [m]
+    (events y = position; a probe at the muzzle is the muzzle event's time),
+    the exit time [s], the front wear W_1, W_2 [m] and v_y [m/s] there."""
+    K = len(p["t_trigger"])
+    o = 2 * K
+    iy = o + IY
+    L_b, t_max = p["L_b"], p["t_max"]
+    positions = np.asarray(positions, dtype=float)
+    at_muzzle = np.abs(positions - L_b) <= 1e-12 * L_b
+
+    def muzzle(t, y, *args):
+        return y[iy] - L_b
+
+    muzzle.terminal, muzzle.direction = True, 1.0
+
+    def probe(q):
+        def ev(t, y, *args):
+            return y[iy] - q
+
+        ev.terminal, ev.direction = False, 1.0
+        return ev
+
+    events = [muzzle] + [probe(q) for q in positions[~at_muzzle]]
+    breaks = np.unique(np.concatenate([[0.0], p["t_trigger"][p["t_trigger"] < t_max], [t_max]]))
+    y0 = initial_state(p)
+    pieces, inner, t_exit, z_exit = [], np.full(int((~at_muzzle).sum()), np.nan), None, None
+    for t_a, t_b in zip(breaks[:-1], breaks[1:]):
+        closed = p["t_trigger"] <= t_a
+        sol = solve_ivp(
+            rhs,
+            (t_a, t_b),
+            y0,
+            method="DOP853",
+            rtol=rtol,
+            atol=atol,
+            events=events,
+            args=(p, closed),
+            dense_output=True,
+        )
+        if sol.status < 0:
+            raise RuntimeError(sol.message)
+        pieces.append((t_a, sol.t[-1], sol.sol))
+        for k, te in enumerate(sol.t_events[1:]):
+            if len(te) and np.isnan(inner[k]):
+                inner[k] = te[0]
+        y0 = sol.y[:, -1]
+        if sol.status == 1:
+            t_exit, z_exit = float(sol.t_events[0][0]), sol.y_events[0][0]
+            break
+    if t_exit is None or np.any(np.isnan(inner)):
+        raise RuntimeError("the independent launch did not reach the muzzle")
+    arrivals = np.full(len(positions), t_exit)
+    arrivals[~at_muzzle] = inner
+    t = np.arange(0.0, t_exit, dt)
+    current = np.empty_like(t)
+    for t_a, t_e, f in pieces:
+        m = (t >= t_a) & (t <= t_e)
+        if m.any():
+            current[m] = f(t[m])[K:o].sum(axis=0)
+    wear = np.array([z_exit[o + IW1], z_exit[o + IW2]])
+    return t, current, arrivals, t_exit, wear, float(z_exit[o + IVY])
+
+
 def solve_scipy(
     p: dict, rtol: float = 1e-6, atol: float = 1e-9, return_trajectory: bool = False, dense_points: int = 0
 ):
