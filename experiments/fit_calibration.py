@@ -367,7 +367,7 @@ def batch_table(rows: list[dict]) -> str:
             ok = [r for r in rs if r["W_ok"][nm]]
             c68 = sum(_w_at_truth(r, nm) <= chi2.ppf(0.68, 1) for r in ok)
             c95 = sum(_w_at_truth(r, nm) <= chi2.ppf(0.95, 1) for r in ok)
-            width = np.median([math.exp(3.92 * r["laplace_sd"][nm]) for r in ok]) if ok else math.nan
+            width = np.median(np.exp(np.minimum([3.92 * r["laplace_sd"][nm] for r in ok], 700.0))) if ok else math.nan
             unid = sum(not r.get("identified", {}).get(nm, r["identified_K_w"] if nm == "K_w" else True) for r in ok)
             err = np.median([abs(math.log(r["estimates"][nm] / r["truth"][nm])) for r in ok]) if ok else math.nan
             lowered = sum(min(r["W"].values()) < -2 * RESTART_DROP for r in ok)
