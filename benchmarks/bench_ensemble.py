@@ -12,8 +12,10 @@ one run, each warmed up first with compile (or cache load) timed apart:
 
   (a) jaxrail's engine, `engine.run_batch`, the batch shared by the local
       devices (one CPU device per usable core, `jaxrail.use_cpu_cores()`),
-      and (a') the same with XLA's evaluation of the vector field and monitor
-      instead of the compiled lane kernels (`fused=False`, jaxrail._accel.kernels);
+      (a') the same with XLA's evaluation of the vector field and monitor
+      instead of the compiled lane kernels (`fused=False`, jaxrail._accel.kernels),
+      and (a'') with the kernels but diffrax's own Tsit5 stage loop instead
+      of the whole step as one kernel (`engine._tsit5_step`);
   (b) the naive jit(vmap(diffeqsolve)) (`simulate.solve_launch` vmapped), one
       device, as the obvious code runs;
   (c) scipy solve_ivp (RK45) with the NumPy right-hand side of
@@ -101,15 +103,21 @@ def jax_batch(n: int, seed: int = 0):
     return params, starts
 
 
-def bench_engine(n: int, lanes: int, devices: int, repeat: int, fused: bool = True) -> dict:
+def bench_engine(n: int, lanes: int, devices: int, repeat: int, fused: bool = True, stage_loop: bool = False) -> dict:
+    import diffrax
     import jax
 
     from jaxrail.solve import engine
 
+    class StageLoopTsit5(diffrax.Tsit5):
+        """Tsit5 by another type: the engine fuses the step of diffrax.Tsit5 itself only."""
+
     params, starts = jax_batch(n)
+    solver = StageLoopTsit5() if stage_loop else diffrax.Tsit5()
 
     def run():
-        return jax.block_until_ready(engine.run_batch(params, starts, lanes=lanes, devices=devices, fused=fused))
+        res = engine.run_batch(params, starts, lanes=lanes, devices=devices, fused=fused, solver=solver)
+        return jax.block_until_ready(res)
 
     t0 = time.perf_counter()
     run()
@@ -324,6 +332,9 @@ def marginal(cores: int, rounds: int = 3, small: int = CLI_SMALL, large: int = C
     per_round = []
     with tempfile.TemporaryDirectory() as cache:
         cold, _ = cli_time(small, cache)  # cold: compiles, fills the persistent cache
+        # the large run's full calls (4096 launches on 2 cores) are a shape the
+        # small run does not compile: warm it too, or round 1 times that compile
+        cold_large, _ = cli_time(large, cache)
         numba_time(small, cores)  # the Numba cache warm too
         for j in range(rounds):
             t_cli = [cli_time(m, cache) for m in (small, large)]
@@ -349,6 +360,7 @@ def marginal(cores: int, rounds: int = 3, small: int = CLI_SMALL, large: int = C
         small=small,
         large=large,
         cold_small_s=cold,
+        cold_large_s=cold_large,
         rounds=per_round,
         cli_marginal=med("cli_marginal"),
         numba_marginal=med("numba_marginal"),
@@ -413,8 +425,8 @@ def print_report(results: dict) -> None:
         mm = results["marginal"]
         small, large = mm["small"], mm["large"]
         print(f"\n`{mm['command']}`, as typed (all cores by default), marginal throughput ({large} - {small}) / "
-              f"(t({large}) - t({small})), start-up and cache load in both (cold start at {small}: "
-              f"{mm['cold_small_s']:.1f} s):")  # fmt: skip
+              f"(t({large}) - t({small})), start-up and cache load in both (cold starts, compiling, at {small}: "
+              f"{mm['cold_small_s']:.1f} s, then at {large}: {mm['cold_large_s']:.1f} s):")  # fmt: skip
         dprime = "numba (d') /s"
         print(f"  {'round':>5s} {'t_cli':>15s} {'CLI /s':>8s} {'numba /s':>9s} {'ratio':>6s} {dprime:>13s} "
               f"{'ratio':>6s} {'load':>6s}")  # fmt: skip
@@ -468,6 +480,8 @@ def main(argv=None) -> int:
     eng = bench_engine(args.n, lanes, devices, args.repeat)
     print("(a') engine, XLA's vector field ...", file=sys.stderr, flush=True)
     eng_xla = bench_engine(args.n, lanes, devices, args.repeat, fused=False)
+    print("(a'') engine, diffrax's stage loop ...", file=sys.stderr, flush=True)
+    eng_loop = bench_engine(args.n, lanes, devices, args.repeat, stage_loop=True)
     print("(b) naive vmap(diffeqsolve) ...", file=sys.stderr, flush=True)
     naive = bench_naive(args.naive_n, 1)
     print("(c) scipy ...", file=sys.stderr, flush=True)
@@ -480,6 +494,7 @@ def main(argv=None) -> int:
     rows = [
         row("(a) jaxrail engine", eng, numba_r),
         row("(a') engine, XLA's kernels", eng_xla, numba_r),
+        row("(a'') engine, diffrax's stages", eng_loop, numba_r),
         row("(b) jit(vmap(diffeqsolve))", naive, numba_r),
         row("(c) scipy solve_ivp + NumPy", scipy_r, numba_r),
         row("(d) numba Dopri5 (prange)", numba_r, numba_r),

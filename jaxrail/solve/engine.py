@@ -31,7 +31,9 @@ per iteration, with diffrax's own pieces:
   quantities below evaluated by compiled lane kernels (`jaxrail._accel.kernels`:
   their jaxprs written out as one C++ loop over the lanes, an XLA FFI call),
   1.4x the throughput of XLA's own evaluation, which XLA-CPU splits into
-  ~20 kernels that each recompute the intermediates they share. The two
+  ~20 kernels that each recompute the intermediates they share; and the
+  whole Tsit5 step (`_tsit5_step`, its six evaluations and stage sums) as
+  one more such kernel in place of diffrax's stage loop. The two
   agree to round-off (XLA contracts some products and sums into fused
   multiply-adds), so with fused=False a launch takes exactly
   `vmap(diffeqsolve)`'s steps and with the kernels it agrees within solver
@@ -115,32 +117,66 @@ def _row_vector_field(t, z, params):
     return vector_field(t[0], z, params)
 
 
+def _tsit5_step(t0, t1, z0, f0, params):
+    """One Tsit5 step of one lane from z0 at t0 [s] to t1 with the rate f0 at
+    its start, as `diffrax.Tsit5().step` computes it (its tableau, its stage
+    times, k_i = f_i dt): the end state, the error estimate, the rate at the
+    end (the FSAL stage) and the seven stage increments k_i (the dense
+    interpolant's). The stage sums run left to right, where diffrax
+    contracts a tableau row with its stage buffer: the same to round-off.
+    The engine compiles it as one lane kernel (`_kernel`), so that a step
+    is one kernel instead of diffrax's stage loop (~9 small XLA kernels a
+    stage, docs/performance.md)."""
+    tableau = diffrax.Tsit5.tableau
+    t0, t1 = t0[0], t1[0]
+    dt = t1 - t0
+    ks = [f0 * dt]
+    for c, row in zip(tableau.c, tableau.a_lower, strict=True):
+        increment = row[0] * ks[0]
+        for a, k in zip(row[1:], ks[1:], strict=True):
+            increment = increment + a * k
+        zi = z0 + increment
+        fi = vector_field(t1 if c == 1 else t0 + c * dt, zi, params)
+        ks.append(fi * dt)
+    error = tableau.b_error[0] * ks[0]
+    for b, k in zip(tableau.b_error[1:], ks[1:], strict=True):
+        error = error + b * k
+    return zi, error, fi, tuple(ks)  # Tsit5's last stage is its solution (ssal)
+
+
 _warned_unavailable = False
 # set once a kernel could not be built and XLA's evaluation stood in for it
 # (an ensemble that recorded the kernels as used refuses to go on then)
 kernels_fell_back = False
 
 
+def _kernel(fn, args):
+    """The compiled lane kernel of one lane's function fn (`kernels.lane_kernel`)
+    for the lanes-last arguments args, or None where it cannot be built
+    (with a warning, once)."""
+    global _warned_unavailable, kernels_fell_back
+    one_lane = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[:-1], x.dtype), args)
+    try:
+        return kernels.lane_kernel(fn, *one_lane)
+    except kernels.KernelUnavailable as e:
+        kernels_fell_back = True
+        if not _warned_unavailable:
+            warnings.warn(f"jaxrail: the engine runs on XLA's kernels only ({e})", stacklevel=3)
+            _warned_unavailable = True
+        return None
+
+
 def _lanewise(fn, fused: bool):
     """One lane's function fn over lanes-last arguments: vmapped, or with
-    `fused` a compiled kernel (`kernels.lane_kernel`) built for the shapes
-    of the arguments it is called with; where that kernel cannot be built,
-    vmapped, with a warning (once)."""
+    `fused` a compiled kernel (`_kernel`) built for the shapes of the
+    arguments it is called with; where that kernel cannot be built,
+    vmapped."""
     vmapped = _per_lane(fn)
     if not fused:
         return vmapped
 
     def call(*args):
-        global _warned_unavailable, kernels_fell_back
-        one_lane = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[:-1], x.dtype), args)
-        try:
-            return kernels.lane_kernel(fn, *one_lane)(*args)
-        except kernels.KernelUnavailable as e:
-            kernels_fell_back = True
-            if not _warned_unavailable:
-                warnings.warn(f"jaxrail: the engine runs on XLA's kernels only ({e})", stacklevel=2)
-                _warned_unavailable = True
-            return vmapped(*args)
+        return (_kernel(fn, args) or vmapped)(*args)
 
     return call
 
@@ -478,18 +514,35 @@ def _solve(
     lanes_thresholds = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (*jnp.shape(x), n_lanes)), thresholds)
     summarise = jax.vmap(_summarise, in_axes=-1)  # results come out lanes first, a row each
 
+    # with the kernels, a Tsit5 step is one kernel (`_tsit5_step`); without
+    # them (or where it cannot be built) diffrax's step
+    fused_step = None
+    if fused and type(solver) is diffrax.Tsit5:
+        step_args = (lanes0.tprev[None], lanes0.tnext[None], lanes0.z, lanes0.z, lanes0.params)
+        fused_step = _kernel(lambda *a: _tsit5_step(*a)[:3], step_args)
+
+    def step(lane):
+        """The solver's step on all lanes: (z1, y_error, dense, solver_state, result)."""
+        t0, t1 = lane.tprev[None], lane.tnext[None]
+        if fused_step is None:
+            state = (lane.first_step, lane.fsal) if fsal_solver else None
+            return solver.step(wide_term, t0, t1, lane.z, lane.params, state, lane.made_jump)
+        # as diffrax's FSAL step: the first stage evaluated for every lane where any lane needs it
+        f0 = jax.lax.cond(
+            jnp.any(lane.first_step | lane.made_jump),
+            lambda: wide_vf(t0, lane.z, lane.params),
+            lambda: lane.fsal,
+        )
+        z1, y_error, f1 = fused_step(t0, t1, lane.z, f0, lane.params)
+        # the stages are not kept: the running quantities need only the first,
+        # the muzzle's interpolant (a few lanes, rarely) evaluates them again
+        dense = dict(y0=lane.z, y1=z1, k=(f0 * (t1 - t0))[None], f0=f0)
+        return z1, y_error, dense, (False, f1), diffrax.RESULTS.successful
+
     def body(carry):
         lane, out, next_slot = carry
         params_ = lane.params
-        z1, y_error, dense, solver_state, solver_result = solver.step(
-            wide_term,
-            lane.tprev[None],
-            lane.tnext[None],
-            lane.z,
-            params_,
-            (lane.first_step, lane.fsal) if fsal_solver else None,
-            lane.made_jump,
-        )
+        z1, y_error, dense, solver_state, solver_result = step(lane)
         # the predicted contact switches (M4, M5) from either end of the step, for the controller
         times = switch_times(lane.tprev, lane.tnext, lane.z, z1, params_) if contact_steps else None
         keep, tprev, tnext, made_jump, controller_state, ok, crossed = adapt(
@@ -517,7 +570,12 @@ def _solve(
             )
             # the barriers keep XLA from fusing the gathers into the root find,
             # so that it compiles to the same code whatever the lane count
-            exit_args = jax.lax.optimization_barrier((*exit_args, g(dense["k"])))
+            if fused_step is None:
+                stages = g(dense["k"])
+            else:  # XLA's evaluation of the fused step's stages: the same to round-off
+                at_exit = (g(lane.tprev[None]), g(lane.tnext[None]), g(lane.z), g(dense["f0"]), lane_at(params_, at))
+                stages = jnp.stack(_per_lane(_tsit5_step)(*at_exit)[3])
+            exit_args = jax.lax.optimization_barrier((*exit_args, stages))
             ext = jax.lax.optimization_barrier(exit_point(*exit_args))
             put_at = jnp.where(valid, at, n_lanes)
             handled = jnp.zeros_like(crossed).at[put_at].set(True, mode="drop")
