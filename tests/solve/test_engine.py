@@ -374,3 +374,32 @@ def test_result_is_json_ready(runs):
     d = take(runs["lanes8"].summary, 0).to_dict()
     json.dumps(d)
     assert d["result"] == "muzzle" and d["lean_side"] in ("right", "left", "none")
+
+
+def test_the_fused_tsit5_step_is_diffrax_tsit5_step():
+    """engine._tsit5_step (the step the kernels compile) against
+    diffrax.Tsit5().step from states along a No.04 launch: end state and
+    error estimate to round-off of the numbers they are summed from, the
+    FSAL rate and every stage increment to round-off amplified by the
+    vector field, so the tableau and the increments k = f dt are diffrax's
+    (a wrong coefficient is off by ~k: a 0.1% error in one of b_error fails
+    it; the stage times matter only across a trigger, which these 0.2 us
+    steps do not cross)."""
+    ex = jaxrail.example(4)
+    sol = simulate(ex.params, ex.start, n_save=21)
+    term = diffrax.ODETerm(engine.vector_field)
+    solver = diffrax.Tsit5()
+    for i in range(2, 20, 3):  # from the break-away to near the muzzle
+        t0 = float(sol.ts[i])
+        z0 = jax.tree_util.tree_map(lambda x: x[i], sol.states).to_flat()  # noqa: B023
+        f0 = engine.vector_field(t0, z0, ex.params)
+        t1 = t0 + 2e-7
+        z1, err, dense, (_, f1), _ = solver.step(term, t0, t1, z0, ex.params, (False, f0), False)
+        z1_, err_, f1_, ks_ = engine._tsit5_step(jnp.array([t0]), jnp.array([t1]), z0, f0, ex.params)
+        k, k_ = np.asarray(dense["k"]), np.asarray(jnp.stack(ks_))
+        summed = np.abs(np.asarray(z0)) + np.abs(k).sum(axis=0)  # what z1 and err are sums of, per component
+        np.testing.assert_array_less(np.abs(np.asarray(z1_) - np.asarray(z1)), 1e-13 * summed + 1e-300)
+        np.testing.assert_array_less(np.abs(np.asarray(err_) - np.asarray(err)), 1e-13 * summed + 1e-300)
+        rate = np.maximum(np.abs(np.asarray(f0)), np.abs(np.asarray(f1)))
+        np.testing.assert_array_less(np.abs(np.asarray(f1_) - np.asarray(f1)), 1e-9 * rate + 1e-300)
+        np.testing.assert_array_less(np.abs(k_ - k), np.broadcast_to(1e-9 * np.abs(k).max(axis=0) + 1e-300, k.shape))
