@@ -522,11 +522,14 @@ def _solve(
         fused_step = _kernel(lambda *a: _tsit5_step(*a)[:3], step_args)
 
     def step(lane):
-        """The solver's step on all lanes: (z1, y_error, dense, solver_state, result)."""
+        """The solver's step on all lanes: (z1, y_error, dense, solver_state,
+        result), dense with the first stage's increment k0 beside the
+        interpolant's arguments."""
         t0, t1 = lane.tprev[None], lane.tnext[None]
         if fused_step is None:
             state = (lane.first_step, lane.fsal) if fsal_solver else None
-            return solver.step(wide_term, t0, t1, lane.z, lane.params, state, lane.made_jump)
+            z1, y_error, dense, state, ok = solver.step(wide_term, t0, t1, lane.z, lane.params, state, lane.made_jump)
+            return z1, y_error, dict(dense, k0=dense["k"][0]), state, ok
         # as diffrax's FSAL step: the first stage evaluated for every lane where any lane needs it
         f0 = jax.lax.cond(
             jnp.any(lane.first_step | lane.made_jump),
@@ -536,7 +539,7 @@ def _solve(
         z1, y_error, f1 = fused_step(t0, t1, lane.z, f0, lane.params)
         # the stages are not kept: the running quantities need only the first,
         # the muzzle's interpolant (a few lanes, rarely) evaluates them again
-        dense = dict(y0=lane.z, y1=z1, k=(f0 * (t1 - t0))[None], f0=f0)
+        dense = dict(y0=lane.z, y1=z1, k0=f0 * (t1 - t0), f0=f0)
         return z1, y_error, dense, (False, f1), diffrax.RESULTS.successful
 
     def body(carry):
@@ -568,13 +571,14 @@ def _solve(
                 g(dense["y0"]),
                 g(dense["y1"]),
             )
-            # the barriers keep XLA from fusing the gathers into the root find,
-            # so that it compiles to the same code whatever the lane count
             if fused_step is None:
                 stages = g(dense["k"])
             else:  # XLA's evaluation of the fused step's stages: the same to round-off
-                at_exit = (g(lane.tprev[None]), g(lane.tnext[None]), g(lane.z), g(dense["f0"]), lane_at(params_, at))
-                stages = jnp.stack(_per_lane(_tsit5_step)(*at_exit)[3])
+                params_at, _, t0_at, t1_at, z0_at, _ = exit_args
+                ks = _per_lane(_tsit5_step)(t0_at[None], t1_at[None], z0_at, g(dense["f0"]), params_at)[3]
+                stages = jnp.stack(ks)
+            # the barriers keep XLA from fusing the gathers into the root find,
+            # so that it compiles to the same code whatever the lane count
             exit_args = jax.lax.optimization_barrier((*exit_args, stages))
             ext = jax.lax.optimization_barrier(exit_point(*exit_args))
             put_at = jnp.where(valid, at, n_lanes)
@@ -600,7 +604,7 @@ def _solve(
             lane.tprev,
             lane.tnext,
             lane.z,
-            dense["k"][0],
+            dense["k0"],
             t_pt,
             z_pt,
             dz_pt,
