@@ -306,6 +306,41 @@ def summarize(ts, ys, p, status="muzzle"):
 # --------------------------------------------------------------------------
 # SciPy reference solver
 # --------------------------------------------------------------------------
+def _pieces(p: dict, method: str, rtol: float, atol: float, extra_events=(), dense_output: bool = False):
+    """`rhs` integrated by solve_ivp piece by piece between trigger times from
+    the initial state, the set of fired modules fixed per piece (so the
+    triggers are jump times), with the muzzle y = L_b as terminal event
+    (events[0]) and `extra_events` after it. Yields (t_a, solution) of each
+    piece; stops after the piece that reached the muzzle or failed."""
+    iy = 2 * len(p["t_trigger"]) + IY
+    t_max, L_b = p["t_max"], p["L_b"]
+
+    def muzzle(t, y, *args):
+        return y[iy] - L_b
+
+    muzzle.terminal, muzzle.direction = True, 1.0
+    breaks = np.unique(np.concatenate([[0.0], p["t_trigger"][p["t_trigger"] < t_max], [t_max]]))
+    breaks = breaks[breaks >= 0.0]
+    y0 = initial_state(p)
+    for t_a, t_b in zip(breaks[:-1], breaks[1:]):
+        closed = p["t_trigger"] <= t_a
+        sol = solve_ivp(
+            rhs,
+            (t_a, t_b),
+            y0,
+            method=method,
+            rtol=rtol,
+            atol=atol,
+            events=[muzzle, *extra_events],
+            args=(p, closed),
+            dense_output=dense_output,
+        )
+        yield t_a, sol
+        if sol.status != 0:
+            return
+        y0 = sol.y[:, -1]
+
+
 def solve_diagnostics(p: dict, positions, dt: float, rtol=1e-9, atol=1e-11):
     """What a launcher's diagnostics would record: `rhs` integrated by SciPy's
     DOP853 piecewise between trigger times (the fired modules fixed per piece,
@@ -316,14 +351,9 @@ def solve_diagnostics(p: dict, positions, dt: float, rtol=1e-9, atol=1e-11):
     K = len(p["t_trigger"])
     o = 2 * K
     iy = o + IY
-    L_b, t_max = p["L_b"], p["t_max"]
+    L_b = p["L_b"]
     positions = np.asarray(positions, dtype=float)
     at_muzzle = np.abs(positions - L_b) <= 1e-12 * L_b
-
-    def muzzle(t, y, *args):
-        return y[iy] - L_b
-
-    muzzle.terminal, muzzle.direction = True, 1.0
 
     def probe(q):
         def ev(t, y, *args):
@@ -332,33 +362,17 @@ def solve_diagnostics(p: dict, positions, dt: float, rtol=1e-9, atol=1e-11):
         ev.terminal, ev.direction = False, 1.0
         return ev
 
-    events = [muzzle] + [probe(q) for q in positions[~at_muzzle]]
-    breaks = np.unique(np.concatenate([[0.0], p["t_trigger"][p["t_trigger"] < t_max], [t_max]]))
-    y0 = initial_state(p)
-    pieces, inner, t_exit, z_exit = [], np.full(int((~at_muzzle).sum()), np.nan), None, None
-    for t_a, t_b in zip(breaks[:-1], breaks[1:]):
-        closed = p["t_trigger"] <= t_a
-        sol = solve_ivp(
-            rhs,
-            (t_a, t_b),
-            y0,
-            method="DOP853",
-            rtol=rtol,
-            atol=atol,
-            events=events,
-            args=(p, closed),
-            dense_output=True,
-        )
+    probes = [probe(q) for q in positions[~at_muzzle]]
+    pieces, inner, t_exit, z_exit = [], np.full(len(probes), np.nan), None, None
+    for t_a, sol in _pieces(p, "DOP853", rtol, atol, probes, dense_output=True):
         if sol.status < 0:
             raise RuntimeError(sol.message)
         pieces.append((t_a, sol.t[-1], sol.sol))
         for k, te in enumerate(sol.t_events[1:]):
             if len(te) and np.isnan(inner[k]):
                 inner[k] = te[0]
-        y0 = sol.y[:, -1]
         if sol.status == 1:
             t_exit, z_exit = float(sol.t_events[0][0]), sol.y_events[0][0]
-            break
     if t_exit is None or np.any(np.isnan(inner)):
         raise RuntimeError("the independent launch did not reach the muzzle")
     arrivals = np.full(len(positions), t_exit)
@@ -392,34 +406,10 @@ def solve_scipy(
     p = copy.copy(p)
     for key in ("t_trigger", "C", "U0", "L_k", "R_k"):
         p[key] = np.asarray(p[key], dtype=float)
-    K = len(p["t_trigger"])
-    iy = 2 * K + IY
-    t_max, L_b = p["t_max"], p["L_b"]
-
-    def muzzle(t, y, *args):
-        return y[iy] - L_b
-
-    muzzle.terminal = True
-    muzzle.direction = 1.0
-
-    breaks = np.unique(np.concatenate([[0.0], p["t_trigger"][p["t_trigger"] < t_max], [t_max]]))
-    breaks = breaks[breaks >= 0.0]
     y0 = initial_state(p)
     ts, ys = [np.array([0.0])], [y0[:, None]]
     status, nfev, n_steps = "t_max", 0, 0
-    for t_a, t_b in zip(breaks[:-1], breaks[1:]):
-        closed = p["t_trigger"] <= t_a
-        sol = solve_ivp(
-            rhs,
-            (t_a, t_b),
-            y0,
-            method="RK45",
-            rtol=rtol,
-            atol=atol,
-            events=muzzle,
-            args=(p, closed),
-            dense_output=dense_points > 0,
-        )
+    for _, sol in _pieces(p, "RK45", rtol, atol, dense_output=dense_points > 0):
         if sol.status < 0:
             status = "failed: " + sol.message
             break
@@ -434,10 +424,8 @@ def solve_scipy(
         else:
             ts.append(sol.t[1:])
             ys.append(sol.y[:, 1:])
-        y0 = sol.y[:, -1]
         if sol.status == 1:
             status = "muzzle"
-            break
     ts, ys = np.concatenate(ts), np.concatenate(ys, axis=1)
     out = summarize(ts, ys, p, status)
     out["num_steps"] = n_steps
