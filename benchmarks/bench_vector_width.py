@@ -42,7 +42,7 @@ def child(width: int, n: int, out: str) -> dict:
     kernels.CXX_FLAGS = tuple(flag if f.startswith("-mprefer-vector-width") else f for f in kernels.CXX_FLAGS)
     import jax
 
-    from benchmarks.bench_ensemble import jax_batch
+    from benchmarks.bench_ensemble import best_of, jax_batch
     from jaxrail.solve import engine
 
     params, starts = jax_batch(n)
@@ -53,17 +53,9 @@ def child(width: int, n: int, out: str) -> dict:
     t0 = time.perf_counter()
     result = run()
     first = time.perf_counter() - t0
-    best = min(_timed(run) for _ in range(3))
+    best, _, _ = best_of(run, 3)
     np.savez(out, *[np.asarray(x) for x in jax.tree_util.tree_leaves(result)])
     return dict(width=width, launches_per_s=n / best, first_call_s=first, wall_s=best)
-
-
-def _timed(fn) -> float:
-    import time
-
-    t0 = time.perf_counter()
-    fn()
-    return time.perf_counter() - t0
 
 
 def main(argv=None) -> int:
